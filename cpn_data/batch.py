@@ -1,0 +1,145 @@
+"""Resumable, shardable batch runner used by every long command.
+
+An item is (index, name); ``index`` is its position in the full, unsharded
+list, so item k always gets ``numpy.random.default_rng([seed, k])`` whichever
+shard or worker runs it. A shard ``I/N`` takes the items with index % N == I.
+An item whose output file exists is skipped (outputs are renamed into place
+only when complete). A failing item is recorded with its reason and the batch
+goes on. ``summary.json`` in the output folder is merged under a file lock, so
+shards running at once on a shared disk each add their records.
+"""
+from __future__ import annotations
+
+import fcntl
+import json
+import multiprocessing as mp
+import os
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+from tqdm import tqdm
+
+from cpn_data.errors import CpnError, InputError
+
+
+@dataclass(frozen=True)
+class Item:
+    index: int  # position in the full list (seeds the item's generator)
+    name: str  # output stem
+    source: str = ""  # what the item is made from (for the summary)
+
+
+def parse_shard(text: str | None) -> tuple[int, int]:
+    """'I/N' -> (I, N) with 0 <= I < N; None -> (0, 1)."""
+    if text is None:
+        return 0, 1
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise InputError(f"--shard must look like I/N (e.g. 0/4), got '{text}'") from None
+    if n < 1 or not 0 <= i < n:
+        raise InputError(f"--shard {text}: need 0 <= I < N")
+    return i, n
+
+
+def shard_items(items: Sequence[Item], shard: tuple[int, int]) -> list[Item]:
+    i, n = shard
+    return [it for it in items if it.index % n == i]
+
+
+def _run_one(args):
+    fn, item = args
+    start = time.perf_counter()
+    try:
+        record = fn(item) or {}
+        record.setdefault("status", "ok")
+    except CpnError as exc:
+        record = {"status": "failed", "reason": str(exc)}
+    except Exception as exc:  # a bug or an unexpected input: record it, keep the batch going
+        last = traceback.extract_tb(exc.__traceback__)[-1]
+        record = {"status": "failed",
+                  "reason": f"{type(exc).__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})"}
+    record["name"] = item.name
+    record["source"] = item.source
+    record["seconds"] = round(time.perf_counter() - start, 3)
+    return record
+
+
+def _init_worker():
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+
+
+def run_batch(items: Sequence[Item], fn: Callable[[Item], dict], out_dir: Path, suffix: str,
+              workers: int = 1, desc: str = "items") -> list[dict]:
+    """Run ``fn`` on every item whose ``out_dir/<name><suffix>`` does not exist yet.
+
+    fn must be picklable (a module-level function or functools.partial) and
+    write its own output atomically. Returns this run's records (finished,
+    skipped and failed items) and merges them into ``out_dir/summary.json``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    todo, records = [], []
+    for it in items:
+        if (out_dir / f"{it.name}{suffix}").exists():
+            records.append({"name": it.name, "source": it.source, "status": "skipped",
+                            "reason": "already done"})
+        else:
+            todo.append(it)
+    bar = tqdm(total=len(todo), desc=desc, unit="item", dynamic_ncols=True)
+    try:
+        if workers <= 1 or len(todo) <= 1:
+            for it in todo:
+                records.append(_run_one((fn, it)))
+                _update_bar(bar, records[-1])
+        else:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_init_worker, maxtasksperchild=50) as pool:
+                for record in pool.imap_unordered(_run_one, [(fn, it) for it in todo]):
+                    records.append(record)
+                    _update_bar(bar, record)
+    finally:
+        bar.close()
+        merge_summary(out_dir / "summary.json", records)
+    return records
+
+
+def _update_bar(bar, record: dict) -> None:
+    bar.update(1)
+    if record["status"] == "failed":
+        tqdm.write(f"  {record['name']}: {record['reason']}")
+
+
+def merge_summary(path: Path, records: list[dict]) -> dict:
+    """Merge records into summary.json (by name, newest wins; 'skipped' keeps the old record)."""
+    path = Path(path)
+    lock = path.with_name(path.name + ".lock")
+    with open(lock, "w") as lf:
+        fcntl.flock(lf, fcntl.LOCK_EX)
+        summary = {"items": {}}
+        if path.exists():
+            try:
+                summary = json.loads(path.read_text())
+            except json.JSONDecodeError:
+                summary = {"items": {}}
+        items = summary.setdefault("items", {})
+        for r in records:
+            if r["status"] == "skipped" and r["name"] in items:
+                continue
+            items[r["name"]] = r
+        states = [r["status"] for r in items.values()]
+        summary["counts"] = {s: states.count(s) for s in ("ok", "failed", "skipped")}
+        summary["failed"] = {n: r["reason"] for n, r in items.items() if r["status"] == "failed"}
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(summary, indent=1, sort_keys=True))
+        os.replace(tmp, path)
+    return summary

@@ -1,0 +1,1 @@
+"""cpn_train: the Contact-Point Network, its dataset and the training loop."""

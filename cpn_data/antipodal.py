@@ -1,0 +1,140 @@
+"""Antipodal contact pairs on one object, with the Panda hand's collision test.
+
+For each sampled surface point p1 (a mesh vertex, drawn with probability
+proportional to its surface area), a ray starts just inside the surface and
+runs along the inverse normal; its first exit through the surface is the
+opposite contact p2. Everything here is in the object frame, metres.
+
+Antipodal test (Coulomb friction, coefficient mu): the contact line d = p2 - p1
+lies inside both friction cones, i.e. the angle between -n1 and d, and between
+n2 and d, are both at most atan(mu). Quality = 1 - max(angle1, angle2) / (pi/2),
+clipped to [0, 1]: 1 when both normals lie on the contact line.
+
+Collision test: the hand, opened to min(width + margin, MAX_WIDTH), is placed
+at each of A approach angles around the grasp vector (cpn_data.geometry
+convention) and an angle is free when no object vertex lies inside any of the
+hand's collision boxes (cpn_data.gripper). Vertices are at most
+``labels.max_edge`` apart, far less than the smallest box side (21 mm), so a
+box that cuts the surface contains vertices.
+"""
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from cpn_data import gripper
+from cpn_data.geometry import approach_basis, normalize
+from cpn_data.mesh import vertex_areas
+
+# Rays whose exit lies closer than this (m) hit a face next to their own start
+# (a concave corner), not the far side.
+MIN_WIDTH = 1e-3
+
+
+def _intersector(mesh: trimesh.Trimesh):
+    try:
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+        return RayMeshIntersector(mesh)
+    except ImportError:  # pragma: no cover - embreex missing
+        from trimesh.ray.ray_triangle import RayMeshIntersector
+
+        return RayMeshIntersector(mesh)
+
+
+def sample_vertices(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of up to ``count`` distinct vertices drawn with probability proportional to their area."""
+    areas = vertex_areas(mesh)
+    count = min(count, int(np.count_nonzero(areas > 0)))
+    return np.sort(rng.choice(len(areas), size=count, replace=False, p=areas / areas.sum()))
+
+
+def opposite_contacts(mesh: trimesh.Trimesh, idx: np.ndarray, ray_length: float, ray_offset: float):
+    """Cast rays from vertices ``idx`` along their inverse normals.
+
+    Returns (keep (K,) indices into idx, p2 (K, 3), n2 (K, 3)) for rays that
+    exit the object within ``ray_length``; n2 is the interpolated outward
+    vertex normal at the exit point.
+    """
+    v = np.asarray(mesh.vertices)[idx]
+    n = np.asarray(mesh.vertex_normals)[idx]
+    origins = v - ray_offset * n
+    dirs = -n
+    locations, ray_ids, tri_ids = _intersector(mesh).intersects_location(origins, dirs, multiple_hits=False)
+    dist = np.einsum("ij,ij->i", locations - origins[ray_ids], dirs[ray_ids])
+    exits = np.einsum("ij,ij->i", mesh.face_normals[tri_ids], dirs[ray_ids]) > 0
+    ok = exits & (dist > MIN_WIDTH) & (dist <= ray_length)
+    ray_ids, tri_ids, locations = ray_ids[ok], tri_ids[ok], locations[ok]
+    order = np.argsort(ray_ids)
+    ray_ids, tri_ids, locations = ray_ids[order], tri_ids[order], locations[order]
+    bary = trimesh.triangles.points_to_barycentric(mesh.triangles[tri_ids], locations)
+    vn = np.asarray(mesh.vertex_normals)[mesh.faces[tri_ids]]  # (K, 3, 3)
+    n2 = normalize(np.einsum("kj,kjd->kd", bary, vn))
+    return ray_ids, locations, n2
+
+
+def antipodal_quality(p1, p2, n1, n2) -> tuple[np.ndarray, np.ndarray]:
+    """Angles of the two normals to the contact line and the quality.
+
+    p1, p2, n1, n2: (M, 3); n outward unit normals. Returns (max_angle (M,)
+    radians, quality (M,) in [0, 1]).
+    """
+    d = normalize(p2 - p1)
+    a1 = np.arccos(np.clip(np.einsum("ij,ij->i", -n1, d), -1, 1))
+    a2 = np.arccos(np.clip(np.einsum("ij,ij->i", n2, d), -1, 1))
+    worst = np.maximum(a1, a2)
+    return worst, np.clip(1.0 - worst / (np.pi / 2), 0.0, 1.0)
+
+
+def free_approaches(vertices: np.ndarray, p1: np.ndarray, p2: np.ndarray, num_angles: int,
+                    margin: float) -> np.ndarray:
+    """Collision-free approach angles of the hand for each pair, against the points ``vertices``.
+
+    vertices: (V, 3) object points; p1, p2: (M, 3) contacts, all in one frame (m).
+    Returns (M, num_angles) bool; pairs wider than the gripper get no free angle.
+    """
+    g = normalize(p2 - p1)
+    e1, e2 = approach_basis(g)
+    t = 2.0 * np.pi * np.arange(num_angles) / num_angles
+    cos_t, sin_t = np.cos(t), np.sin(t)
+    widths = np.linalg.norm(p2 - p1, axis=1)
+    free = np.zeros((len(p1), num_angles), dtype=bool)
+    for m in np.flatnonzero(widths <= gripper.MAX_WIDTH):
+        boxes = gripper.hand_boxes(min(widths[m] + margin, gripper.MAX_WIDTH))
+        rel = vertices - 0.5 * (p1[m] + p2[m])
+        a, y, b = rel @ e1[m], rel @ g[m], rel @ e2[m]
+        # TCP coordinates at angle t: z = a cos t + b sin t, x = b cos t - a sin t, y unchanged
+        hit = np.zeros(num_angles, dtype=bool)
+        for lo, hi in boxes:
+            sel = (y >= lo[1]) & (y <= hi[1])
+            r = np.hypot(a[sel], b[sel])
+            r_near = np.hypot(max(0.0, lo[0], -hi[0]), max(0.0, lo[2], -hi[2]))
+            sel_idx = np.flatnonzero(sel)[r >= r_near]
+            if len(sel_idx) == 0:
+                continue
+            aa, bb = a[sel_idx, None], b[sel_idx, None]
+            z = aa * cos_t + bb * sin_t
+            x = bb * cos_t - aa * sin_t
+            inside = (z >= lo[2]) & (z <= hi[2]) & (x >= lo[0]) & (x <= hi[0])
+            hit |= inside.any(axis=0)
+        free[m] = ~hit
+    return free
+
+
+def label_pairs(mesh: trimesh.Trimesh, cfg, rng: np.random.Generator) -> dict:
+    """Sample and label contact pairs on a watertight, subdivided mesh (object frame, metres).
+
+    cfg: LabelsConfig. Returns a dict of arrays p1, p2, n1, n2 (M, 3), label
+    (M,) uint8, quality (M,) float32, free (M, A) bool.
+    """
+    idx = sample_vertices(mesh, cfg.max_pairs, rng)
+    keep, p2, n2 = opposite_contacts(mesh, idx, cfg.ray_length, cfg.ray_offset)
+    p1 = np.asarray(mesh.vertices)[idx[keep]]
+    n1 = np.asarray(mesh.vertex_normals)[idx[keep]]
+    worst, quality = antipodal_quality(p1, p2, n1, n2)
+    antipodal = worst <= np.arctan(cfg.friction)
+    widths = np.linalg.norm(p2 - p1, axis=1)
+    free = free_approaches(np.asarray(mesh.vertices), p1, p2, cfg.approach_angles, cfg.width_margin)
+    label = antipodal & (widths <= gripper.MAX_WIDTH) & free.any(axis=1)
+    return dict(p1=p1, p2=p2, n1=n1, n2=n2, label=label.astype(np.uint8), quality=quality.astype(np.float32),
+                free=free, antipodal=antipodal, widths=widths, sampled=len(idx))

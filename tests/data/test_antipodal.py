@@ -1,0 +1,73 @@
+"""Antipodal labelling on shapes with known answers."""
+import numpy as np
+import pytest
+
+from cpn_data.antipodal import antipodal_quality, free_approaches, label_pairs
+from cpn_data.config import LabelsConfig
+from cpn_data.geometry import normalize
+from cpn_data.mesh import repair, subdivide
+from tests import meshes
+
+CFG = LabelsConfig(max_pairs=600)
+
+
+def _label(mesh, seed=0):
+    solid, _ = repair(mesh, "test")
+    return label_pairs(subdivide(solid, CFG.max_edge), CFG, np.random.default_rng(seed))
+
+
+def test_small_sphere_is_graspable_everywhere():
+    r = _label(meshes.sphere(0.05))
+    assert len(r["p1"]) > 500
+    assert r["label"].mean() >= 0.95
+    assert np.abs(r["widths"] - 0.05).max() < 1e-3
+    assert np.abs(r["p2"] + r["p1"]).max() < 1e-3  # p2 is the antipode of p1
+    assert r["quality"].min() > 0.95
+
+
+def test_large_sphere_is_too_wide():
+    r = _label(meshes.sphere(0.10))
+    assert len(r["p1"]) > 500
+    assert r["label"].sum() == 0
+    assert r["widths"].min() > 0.099
+
+
+def test_box_positives_only_across_thin_axis():
+    r = _label(meshes.box((0.03, 0.12, 0.12)))
+    pos = r["label"].astype(bool)
+    assert pos.sum() > 100
+    g = normalize(r["p2"][pos] - r["p1"][pos])
+    assert np.abs(g[:, 0]).min() > np.cos(np.radians(17))
+    assert np.abs(r["widths"][pos] - 0.03).max() < 1e-3
+    # grasps from the middle of the big faces collide with the palm: not every pair across x is free
+    across = (np.abs(normalize(r["p2"] - r["p1"])[:, 0]) > 0.99)
+    assert (~pos[across]).sum() > 0
+
+
+def test_quality_known_angles():
+    p1 = np.zeros((3, 3))
+    p2 = np.array([[0.04, 0, 0]] * 3)
+    n1 = np.array([[-1.0, 0, 0]] * 3)
+    tilt = np.radians([0.0, 45.0, 90.0])
+    n2 = np.stack([np.cos(tilt), np.sin(tilt), np.zeros(3)], axis=1)
+    worst, q = antipodal_quality(p1, p2, n1, n2)
+    np.testing.assert_allclose(worst, tilt, atol=1e-7)
+    np.testing.assert_allclose(q, [1.0, 0.5, 0.0], atol=1e-7)
+
+
+def test_free_approaches_palm_blocked_by_wall():
+    # pair across x at the origin; a wall of points at z = -0.06 (behind the TCP from above)
+    p1, p2 = np.array([[-0.01, 0, 0]]), np.array([[0.01, 0, 0]])
+    free_empty = free_approaches(np.zeros((0, 3)) + 10.0, p1, p2, 8, 0.01)
+    assert free_empty.all()
+    xs, ys = np.meshgrid(np.linspace(-0.1, 0.1, 41), np.linspace(-0.1, 0.1, 41))
+    wall = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 0.06)], axis=1)
+    free = free_approaches(wall, p1, p2, 8, 0.01)[0]
+    # grasp vector x: angle 0 approaches along -z (from above, palm at +z, into the wall)
+    assert not free[0]
+    assert free[4]  # approaching from below keeps the palm away from the wall
+
+
+def test_pairs_wider_than_gripper_have_no_free_angle():
+    p1, p2 = np.array([[-0.05, 0, 0]]), np.array([[0.05, 0, 0]])
+    assert not free_approaches(np.array([[1.0, 1.0, 1.0]]), p1, p2, 16, 0.01).any()

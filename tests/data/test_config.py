@@ -1,0 +1,48 @@
+"""Config loading and validation."""
+import pytest
+
+from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, load_config, override
+from cpn_data.errors import ConfigError
+
+
+@pytest.mark.parametrize("name", ["default.toml", "paper.toml"])
+def test_profiles_load(name):
+    cfg = load_config(PROJECT_ROOT / "configs" / name)
+    assert cfg.tsdf.shape == (128, 128, 96)
+    assert cfg.tsdf.size == pytest.approx((0.384, 0.384, 0.288))
+
+
+def test_paper_profile_values():
+    cfg = load_config(PROJECT_ROOT / "configs" / "paper.toml")
+    assert cfg.tsdf.truncation == 0.005 and cfg.scene.views == 20
+    assert cfg.train.batch_size == 24 and cfg.train.epochs == 50 and cfg.train.lr == 5e-4
+    assert cfg.detect.ray_steps == 50 and cfg.detect.approaches == 32
+
+
+def test_unknown_key_names_file_and_key(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[labels]\nmax_pair = 3\n")
+    with pytest.raises(ConfigError, match=r"bad.toml: unknown key 'labels.max_pair'"):
+        load_config(p)
+
+
+def test_wrong_type_and_bad_value(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text('[labels]\nmax_pairs = "many"\n')
+    with pytest.raises(ConfigError, match="labels.max_pairs must be an integer"):
+        load_config(p)
+    p.write_text("[labels]\nfriction = -1\n")
+    with pytest.raises(ConfigError, match="labels.friction must be positive"):
+        load_config(p)
+    p.write_text("[labels\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(p)
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_override_wins_and_skips_none():
+    cfg = load_config(DEFAULT_CONFIG)
+    new = override(cfg, **{"labels.max_pairs": 7, "labels.friction": None})
+    assert new.labels.max_pairs == 7 and new.labels.friction == cfg.labels.friction
+    assert cfg.labels.max_pairs != 7  # the original is untouched

@@ -1,0 +1,50 @@
+"""HDF5 store round trips."""
+import numpy as np
+import pytest
+
+from cpn_data.errors import InputError
+from cpn_data.store import ObjectLabels, SceneData, read_labels, read_scene, write_labels, write_scene
+
+
+def _labels(rng):
+    m = 20
+    free = rng.random((m, 64)) > 0.5
+    return ObjectLabels(object="x", source="src", scale=1.0, friction=0.3, max_width=0.08, approach_angles=64,
+                        vertices=rng.random((10, 3)), faces=rng.integers(0, 10, (5, 3)), normals=rng.random((10, 3)),
+                        p1=rng.random((m, 3)), p2=rng.random((m, 3)), n1=rng.random((m, 3)), n2=rng.random((m, 3)),
+                        label=rng.integers(0, 2, m), quality=rng.random(m), free_angles=free.sum(1),
+                        free_mask=np.packbits(free, axis=1), config={"a": 1})
+
+
+def test_labels_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    lab = _labels(rng)
+    write_labels(tmp_path / "x.h5", lab)
+    back = read_labels(tmp_path / "x.h5")
+    np.testing.assert_allclose(back.p1, lab.p1.astype(np.float32))
+    np.testing.assert_array_equal(back.free(), np.unpackbits(lab.free_mask, axis=1).astype(bool))
+    assert back.config == {"a": 1} and back.object == "x"
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_scene_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    sc = SceneData(voxel_size=0.003, origin=np.zeros(3), truncation=0.005, seed=1, num_objects=2,
+                   tsdf={6: rng.random((4, 5, 6)) * 2 - 1}, tsdf_clean=rng.random((4, 5, 6)),
+                   names=["a", "b"], poses=np.tile(np.eye(4), (2, 1, 1)), scales=np.ones(2),
+                   pos=rng.random((3, 2, 3)), neg=rng.random((4, 2, 3)), intrinsics=np.eye(3),
+                   extrinsics=np.tile(np.eye(4), (6, 1, 1)))
+    write_scene(tmp_path / "s.h5", sc)
+    back = read_scene(tmp_path / "s.h5")
+    assert back.names == ["a", "b"] and list(back.tsdf) == [6] and back.shape == (4, 5, 6)
+    np.testing.assert_allclose(back.tsdf[6], sc.tsdf[6], atol=1e-3)  # stored as float16
+    np.testing.assert_allclose(back.pos, sc.pos.astype(np.float32))
+
+
+def test_unreadable_files_name_the_file(tmp_path):
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not hdf5")
+    with pytest.raises(InputError, match="bad.h5"):
+        read_labels(bad)
+    with pytest.raises(InputError, match="not found"):
+        read_scene(tmp_path / "missing.h5")

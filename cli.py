@@ -81,6 +81,116 @@ def label_meshes_cmd(
     _print_summary(summary)
 
 
+@app.command("train")
+def train_cmd(
+    data: Annotated[Path, typer.Option("--data", help="Folder with scenes/*.h5 (make-scenes' OUT, or OUT/scenes).")],
+    run: Annotated[Path, typer.Option("--run", help="Run folder: checkpoints/{last,best}.pt, metrics.jsonl, "
+                                                   "curves.png.")],
+    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Epochs (total, also when resuming).")] = None,
+    config: ConfigOpt = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue from RUN/checkpoints/last.pt.")] = False,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu or cuda (default: cuda if present).")] = None,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of init, shuffling, pairs, augmentation.")] = None,
+    batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Volumes per step.")] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", min=0, help="DataLoader workers.")] = None,
+):
+    """Train the Contact-Point Network on scene files (also under torchrun, one process per GPU)."""
+    from cpn_train.train import train
+
+    try:
+        cfg = _config(config, **{"train.epochs": epochs, "train.seed": seed, "train.batch_size": batch_size,
+                                 "train.num_workers": workers})
+        summary = train(cfg, data, run, resume=resume, device=device)
+    except CpnError as exc:
+        _fail(exc)
+    if summary["rank"] == 0:
+        _print_summary(summary)
+
+
+@app.command("detect")
+def detect_cmd(
+    scene: Annotated[Path, typer.Argument(help="Scene file (scenes/<scene>.h5).")],
+    out: Annotated[Path, typer.Option("--out", help="Grasps JSON to write.")],
+    volume: Annotated[Optional[str], typer.Option("--volume", help="tsdf/N or tsdf_clean (default: most views).")] = None,
+    scorer: Annotated[str, typer.Option("--scorer", help="cpn | antipodal | random.")] = "cpn",
+    checkpoint: Annotated[Optional[Path], typer.Option("--checkpoint", help="CPN checkpoint (scorer cpn).")] = None,
+    png: Annotated[Optional[Path], typer.Option("--png", help="Also draw the best grasps to this PNG.")] = None,
+    config: ConfigOpt = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu | cuda (default: cuda if present).")] = None,
+    seed: SeedOpt = 0,
+):
+    """Detect grasps on one TSDF of a scene file and write them as grasps JSON."""
+    from cpn_eval.detect import detect_file
+
+    try:
+        summary = detect_file(_config(config), scene, out, volume=volume, scorer=scorer, checkpoint=checkpoint,
+                              png=png, device=device, seed=seed)
+    except CpnError as exc:
+        _fail(exc)
+    _print_summary(summary)
+
+
+def _counts(text: Optional[str]) -> Optional[list[int]]:
+    """'5,10,15,20' -> [5, 10, 15, 20]; None stays None."""
+    if text is None:
+        return None
+    try:
+        counts = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        counts = []
+    if not counts or min(counts) < 1:
+        raise CpnError(f"--num-objects must be positive integers separated by commas (e.g. 5,10,15,20), got '{text}'")
+    return counts
+
+
+@app.command("make-scenes")
+def make_scenes_cmd(
+    objects: ObjectsOpt,
+    labels: Annotated[Path, typer.Option("--labels", help="Folder of <object>.h5 labels (OUT/labels of label-meshes).")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder; scenes go to OUT/scenes/.")],
+    num_scenes: Annotated[int, typer.Option("--num-scenes", min=1, help="Scenes to make (0 .. M-1).")],
+    num_objects: Annotated[Optional[str], typer.Option("--num-objects", help="Object counts cycled over the "
+                                                       "scenes, e.g. 5,10,15,20.")] = None,
+    mode: Annotated[Optional[str], typer.Option("--mode", help="pile | packed | stacked.")] = None,
+    views: Annotated[Optional[int], typer.Option("--views", min=1, help="Camera views per scene.")] = None,
+    config: ConfigOpt = None,
+    workers: WorkersOpt = 1,
+    shard: ShardOpt = None,
+    seed: SeedOpt = 0,
+    save_depth: Annotated[Optional[bool], typer.Option("--save-depth/--no-save-depth",
+                                                       help="Store the clean and noisy depth images.")] = None,
+):
+    """Simulate clutter scenes, fuse noisy TSDF volumes and label contact pairs in them."""
+    from cpn_data.batch import parse_shard
+    from cpn_data.scenes import make_scenes
+
+    try:
+        cfg = _config(config, **{"scene.num_objects": _counts(num_objects), "scene.mode": mode,
+                                 "scene.views": views, "scene.save_depth": save_depth})
+        summary = make_scenes(cfg, objects, labels, out, num_scenes, workers=workers, shard=parse_shard(shard),
+                              seed=seed)
+    except CpnError as exc:
+        _fail(exc)
+    _print_summary(summary)
+
+
+@app.command("show-scene")
+def show_scene_cmd(
+    file: Annotated[Path, typer.Argument(help="A scenes/<scene>.h5 file.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for the PNGs.")],
+    labels: Annotated[Optional[Path], typer.Option("--labels", help="Labels folder for colour images "
+                                                   "(default: the one recorded in the scene).")] = None,
+):
+    """Write PNGs of a scene: views (colour, clean and noisy depth), TSDF slices, surface with pairs."""
+    from cpn_data.show import show_scene
+
+    try:
+        for path in show_scene(file, out, labels):
+            typer.echo(str(path))
+    except CpnError as exc:
+        _fail(exc)
+
+
 def main() -> None:  # pragma: no cover
     app()
 

@@ -88,54 +88,154 @@ class SceneConfig:
     width: int = 640  # image width (px)
     height: int = 480  # image height (px)
     fov_y: float = 42.0  # vertical field of view (deg)
+    near: float = 0.05  # render clip plane (m)
+    far: float = 2.0  # render clip plane (m); nothing beyond it is seen
     surface_threshold: float = 0.5  # keep a pair if |clean TSDF| < this at both contacts (TSDF units)
     mismatch_angle: float = 17.0  # re-paired contacts must turn the grasp vector by more than this (deg)
+    mismatch_ratio: float = 1.0  # mismatched negatives made per positive
     min_pairs: int = 10  # skip a scene with fewer positives or negatives
     save_depth: bool = False  # store depth/clean and depth/noisy
+    hand_spacing: float = 0.005  # hand check: other objects' mesh edges split to this (m); boxes grow by it / sqrt(3)
+    # tray (centred on the TSDF grid's x-y centre; its floor is the table top z = 0)
+    tray_size: float = 0.384  # floor side (m)
+    tray_depth: float = 0.1  # wall height (m)
+    tray_wall_angle: float = 70.0  # wall slope from the floor (deg; 90 = upright walls)
+    # physics (PyBullet)
+    time_step: float = 0.004166667  # simulation step (s), 1/240
+    friction: float = 0.5  # lateral friction of objects, tray and table in the simulation
+    density: float = 400.0  # object density for masses (kg/m^3)
+    min_mass: float = 0.02  # lightest object (kg)
+    drop_gap: float = 0.03  # a dropped object starts this far (m) above the highest body
+    drop_interval: float = 0.25  # simulated time (s) between two drops (pile, stacked)
+    stacked_region: float = 0.4  # stacked: objects drop in a central square of this fraction of the floor side
+    packed_tries: int = 20  # packed: placements tried per object before it is left out
+    settle_time: float = 4.0  # settling timeout (simulated s)
+    rest_speed: float = 0.01  # at rest below this linear speed (m/s)
+    rest_angular_speed: float = 0.2  # ... and below this angular speed (rad/s)
+    explode_speed: float = 6.0  # a body faster than this (m/s) means the simulation blew up: retry
+    max_attempts: int = 3  # tries (new seed each) of a scene whose simulation blows up
+    # collision shapes of dynamic bodies (cached next to the labels)
+    convex_ratio: float = 0.97  # volume / hull volume at or above which an object is its own hull
+    vhacd_resolution: int = 100000  # V-HACD voxels for concave objects
 
     def __post_init__(self):
         if self.mode not in ("pile", "packed", "stacked"):
             raise ConfigError(f"scene.mode must be pile, packed or stacked, got '{self.mode}'")
-        _positive(self, "scene", "views", "width", "height", "fov_y")
+        _positive(self, "scene", "views", "width", "height", "fov_y", "near", "far", "surface_threshold",
+                  "tray_size", "tray_depth", "time_step", "density", "settle_time", "rest_speed",
+                  "rest_angular_speed", "explode_speed", "max_attempts", "packed_tries", "stacked_region",
+                  "convex_ratio", "vhacd_resolution", "hand_spacing")
+        _nonnegative(self, "scene", "mismatch_angle", "mismatch_ratio", "min_pairs", "min_mass", "drop_gap",
+                     "drop_interval")
+        if not self.num_objects or min(self.num_objects) < 1:
+            raise ConfigError(f"scene.num_objects must be a non-empty list of positive counts, "
+                              f"got {list(self.num_objects)}")
+        if not self.save_views or min(self.save_views) < 1 or list(self.save_views) != sorted(set(self.save_views)):
+            raise ConfigError(f"scene.save_views must be increasing positive view counts, got {list(self.save_views)}")
+        if not 0 < self.tray_wall_angle <= 90:
+            raise ConfigError(f"scene.tray_wall_angle must be in (0, 90] degrees, got {self.tray_wall_angle!r}")
+        if self.far <= self.near:
+            raise ConfigError(f"scene.far ({self.far}) must be beyond scene.near ({self.near})")
+        for key in ("radius", "polar"):
+            lo, hi = getattr(self, key)
+            if lo > hi:
+                raise ConfigError(f"scene.{key} must be (low, high), got {[lo, hi]}")
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    encoder: tuple[int, ...] = (16, 32, 64, 128)  # channels of the stride-2 encoder levels
-    decoder: tuple[int, ...] = (64, 32, 16)  # channels of the decoder levels, coarse to fine
-    feature_levels: int = 3  # decoder levels read at each contact (finest last)
-    mlp: tuple[int, ...] = (128, 64)  # hidden widths of the pair MLP
-    groups: int = 4  # GroupNorm groups (0 disables normalisation)
+    stem: int = 0  # channels of a stride-1 block at full resolution before the encoder (0: none)
+    encoder: tuple[int, ...] = (8, 16, 32, 64)  # channels of the stride-2 encoder blocks (strides 2, 4, 8, ...)
+    blocks: int = 0  # extra stride-1 blocks after each stride-2 encoder block
+    decoder: tuple[int, ...] = (32, 16, 8)  # channels of the decoder levels, coarse to fine; each doubles the resolution
+    feature_levels: int = 3  # finest decoder levels read at each contact (their widths add up to the contact feature)
+    mlp: tuple[int, ...] = (64, 32)  # widths of the MLP blocks on the concatenated pair feature, before the logit
+    groups: int = 4  # GroupNorm groups (0 disables normalisation); must divide every width
+    slope: float = 0.01  # LeakyReLU negative slope
+    symmetric: bool = True  # score(p1, p2) == score(p2, p1): the pair MLP is averaged over both contact orders
+
+    def __post_init__(self):
+        widths = (self.stem,) * (self.stem > 0) + tuple(self.encoder) + tuple(self.decoder) + tuple(self.mlp)
+        if not self.encoder or min(self.encoder) <= 0:
+            raise ConfigError(f"model.encoder must be a non-empty list of positive widths, got {list(self.encoder)}")
+        if not 1 <= len(self.decoder) <= len(self.encoder) or min(self.decoder) <= 0:
+            raise ConfigError(f"model.decoder must have 1 to {len(self.encoder)} positive widths "
+                              f"(one per encoder level), got {list(self.decoder)}")
+        if not 1 <= self.feature_levels <= len(self.decoder):
+            raise ConfigError(f"model.feature_levels must be 1 to {len(self.decoder)}, got {self.feature_levels}")
+        if not self.mlp or min(self.mlp) <= 0:
+            raise ConfigError(f"model.mlp must be a non-empty list of positive widths, got {list(self.mlp)}")
+        _nonnegative(self, "model", "stem", "blocks", "groups", "slope")
+        if self.groups and any(w % self.groups for w in widths[:len(widths) - len(self.mlp)]):
+            raise ConfigError(f"model.groups = {self.groups} must divide every stem, encoder and decoder width")
+
+    @property
+    def output_stride(self) -> int:
+        """Accumulated stride of the finest decoder level (1 = full resolution)."""
+        return 2 ** (len(self.encoder) - len(self.decoder))
+
+    @property
+    def feature_dim(self) -> int:
+        """Channels of one contact's feature (the widths of the levels read)."""
+        return sum(self.decoder[-self.feature_levels:])
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     epochs: int = 50
-    batch_size: int = 24
-    lr: float = 5e-4
-    weight_decay: float = 5e-4
+    batch_size: int = 24  # volumes per optimisation step, over all processes under torchrun
+    lr: float = 5e-4  # Adam learning rate
+    weight_decay: float = 5e-4  # Adam (L2) weight decay
     lr_decay: float = 0.95  # exponential learning-rate decay per epoch
-    pairs_per_volume: int = 512
-    pos_weight: float = 1.0  # BCE weight of positives
-    val_fraction: float = 0.1  # share of scenes held out (split by scene)
-    num_workers: int = 0  # DataLoader workers
-    seed: int = 0
+    pairs_per_volume: int = 512  # pairs per sample, half positives and half negatives where the scene has both
+    pos_weight: float = 1.0  # BCE weight of positives (class weighting)
+    val_fraction: float = 0.1  # share of scenes held out for validation (split by scene, at least one)
+    augment: bool = True  # random 90-degree turns about z (square xy grid) and x/y flips
+    num_workers: int = 0  # DataLoader worker processes
+    amp: bool = True  # mixed precision on CUDA (bfloat16 where supported, else float16); ignored on the CPU
+    seed: int = 0  # model init, shuffling, pair sampling and augmentation
+
+    def __post_init__(self):
+        _positive(self, "train", "epochs", "batch_size", "lr", "lr_decay", "pairs_per_volume", "pos_weight")
+        _nonnegative(self, "train", "weight_decay", "num_workers", "seed")
+        if not 0 <= self.val_fraction < 1:
+            raise ConfigError(f"train.val_fraction must be in [0, 1), got {self.val_fraction!r}")
 
 
 @dataclass(frozen=True)
 class DetectConfig:
     mc_step: int = 2  # marching-cubes step size (voxels)
+    min_contact_z: float = 0.005  # surface vertices below this world height (m) are skipped: the table, and
+    #   contacts so low that the fingertips (8.8 mm past the TCP) would hit the table
     ray_steps: int = 50  # samples along the inverse normal
-    ray_min: float = 0.01  # search start (m)
+    ray_min: float = 0.01  # search start (m) along the inverse normal; the paper's code starts at 0.01
     ray_max: float = 0.08  # search end (m): the gripper's max width
-    top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection
+    top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
     min_pairs: int = 32  # at least this many pairs go on, whatever the fraction
-    approaches: int = 32  # approach vectors per pair
-    pose_fraction: float = 0.001  # share of collision-checked poses kept (most free points first)
-    min_poses: int = 16
-    nms_radius: float = 0.02  # metres
-    nms_angle: float = 30.0  # degrees
-    max_grasps: int = 50
+    approaches: int = 32  # approach vectors per pair, evenly spaced around the grasp vector
+    max_approach_z: float = 0.0  # drop approach vectors whose z component exceeds this (hand from below the table)
+    width_margin: float = 0.02  # the hand opens to width + margin (capped at the max width) (m); paper's code 0.02
+    collision_spacing: float = 0.005  # spacing (m) of the hand's collision points on its box faces
+    max_occupied: int = 0  # a pose with more hand points in occupied voxels (TSDF < 0, unknown too) is dropped
+    pose_fraction: float = 0.001  # share of collision-checked poses kept (most free points, then score)
+    min_poses: int = 64  # at least this many poses go to NMS
+    nms_radius: float = 0.02  # NMS: grasps closer than this (m) ...
+    nms_angle: float = 30.0  # ... and turned by less than this (deg) are duplicates
+    max_grasps: int = 50  # grasps returned at most
+
+    def __post_init__(self):
+        _positive(self, "detect", "mc_step", "ray_steps", "ray_max", "top_fraction", "approaches",
+                  "collision_spacing", "pose_fraction", "nms_angle", "max_grasps")
+        _nonnegative(self, "detect", "ray_min", "min_pairs", "width_margin", "max_occupied", "min_poses",
+                     "nms_radius")
+        if self.ray_steps < 2 or not self.ray_min < self.ray_max:
+            raise ConfigError(f"detect: need ray_steps >= 2 and ray_min < ray_max, got {self.ray_steps}, "
+                              f"{self.ray_min}, {self.ray_max}")
+        for name in ("top_fraction", "pose_fraction"):
+            if getattr(self, name) > 1:
+                raise ConfigError(f"detect.{name} must be in (0, 1], got {getattr(self, name)!r}")
+        if not -1.0 <= self.max_approach_z <= 1.0:
+            raise ConfigError(f"detect.max_approach_z must be in [-1, 1], got {self.max_approach_z!r}")
 
 
 @dataclass(frozen=True)

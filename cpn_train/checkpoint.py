@@ -1,0 +1,92 @@
+"""Self-contained checkpoints: weights, model and TSDF settings, epoch, metrics.
+
+A checkpoint (DESIGN.md section 4) is a dict saved with ``torch.save``::
+
+    {"format_version": 1,
+     "model": state_dict (CPU tensors),
+     "config": {"model": ModelConfig fields, "tsdf": TsdfConfig fields},
+     "epoch": completed epochs,
+     "metrics": validation metrics of that epoch,
+     "train_state": optimizer, scheduler, scaler, RNG states (last.pt only; for --resume)}
+
+It holds only tensors and plain Python values, so it loads with
+``torch.load(weights_only=True)`` and never needs the training config file.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import torch
+
+from cpn_data.config import TsdfConfig, config_from_dict
+from cpn_data.errors import ConfigError, InputError
+from cpn_train.model import CPN
+
+CHECKPOINT_FORMAT = 1
+
+
+def unwrap(model: torch.nn.Module) -> torch.nn.Module:
+    """The CPN inside a DistributedDataParallel wrapper (or the model itself)."""
+    return model.module if hasattr(model, "module") else model
+
+
+def save_checkpoint(path: Path, model: torch.nn.Module, tsdf_cfg: TsdfConfig, epoch: int, metrics: dict,
+                    train_state: dict | None = None) -> None:
+    """Write a checkpoint to ``path`` (via a temporary file, renamed when complete)."""
+    net = unwrap(model)
+    state = {
+        "format_version": CHECKPOINT_FORMAT,
+        "model": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+        "config": {"model": dataclasses.asdict(net.cfg), "tsdf": dataclasses.asdict(tsdf_cfg)},
+        "epoch": int(epoch),
+        "metrics": dict(metrics),
+    }
+    if train_state is not None:
+        state["train_state"] = train_state
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> dict:
+    """The raw checkpoint dict; InputError naming the file if it is missing or not a cpn checkpoint."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: checkpoint file not found")
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # torch raises many kinds for a damaged file
+        raise InputError(f"{path}: not a readable checkpoint ({exc.__class__.__name__})") from None
+    if not isinstance(state, dict) or not {"model", "config", "epoch"} <= set(state):
+        raise InputError(f"{path}: not a cpn checkpoint (needs 'model', 'config', 'epoch')")
+    if state.get("format_version", CHECKPOINT_FORMAT) != CHECKPOINT_FORMAT:
+        raise InputError(f"{path}: checkpoint format_version {state['format_version']} is not {CHECKPOINT_FORMAT}")
+    return state
+
+
+def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[CPN, dict]:
+    """Rebuild the CPN of a checkpoint, in eval mode on ``device``.
+
+    Returns (model, meta); meta holds ``model_config`` (ModelConfig),
+    ``tsdf_config`` (TsdfConfig: the grid the net was trained on), ``config``
+    (both as plain dicts), ``epoch``, ``metrics`` and ``path``.
+    """
+    state = load_checkpoint(path, device)
+    try:
+        cfg = config_from_dict({k: state["config"][k] for k in ("model", "tsdf")})
+    except (ConfigError, KeyError, TypeError) as exc:
+        raise InputError(f"{path}: checkpoint has bad settings ({exc})") from None
+    model = CPN(cfg.model)
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        first = str(exc).splitlines()[0]
+        raise InputError(f"{path}: weights do not match the stored model settings ({first})") from None
+    model.to(device).eval()
+    meta = {"model_config": cfg.model, "tsdf_config": cfg.tsdf, "config": state["config"],
+            "epoch": state["epoch"], "metrics": state.get("metrics", {}), "path": str(path)}
+    return model, meta

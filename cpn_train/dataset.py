@@ -1,0 +1,137 @@
+"""Training samples from scene files: one TSDF volume with P balanced contact pairs.
+
+Every ``tsdf/<n>`` volume of every ``scenes/*.h5`` file is a sample; its pairs
+are the scene's positives and negatives. Sample ``idx`` of epoch ``e`` draws its
+pairs and augmentation from ``numpy.random.default_rng([seed, e, idx])``, so an
+epoch is the same whichever process or worker loads it, and a resumed run sees
+the same data as an uninterrupted one.
+"""
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from cpn_data.errors import InputError
+from cpn_data.store import read_scene_volume, scene_volume_keys
+
+
+def scene_files(data: Path) -> list[Path]:
+    """The scene files of ``data``: DIR/scenes/*.h5, or DIR/*.h5 when DIR is the scenes folder itself."""
+    data = Path(data)
+    if not data.is_dir():
+        raise InputError(f"{data}: data folder not found")
+    folder = data / "scenes" if (data / "scenes").is_dir() else data
+    files = sorted(folder.glob("*.h5"))
+    if not files:
+        raise InputError(f"{folder}: no scene files (*.h5); run `cpn make-scenes` first")
+    return files
+
+
+def split_scenes(files: list[Path], val_fraction: float) -> tuple[list[Path], list[Path]]:
+    """Deterministic train/validation split by scene: (train, val).
+
+    Scenes are ordered by a hash of their file name and the first
+    ``round(val_fraction * n)`` (at least one, when ``val_fraction > 0`` and
+    there are two or more scenes) go to validation, so adding scenes moves few
+    of the old ones. With a single scene, or ``val_fraction = 0``, val is empty.
+    """
+    files = sorted(files)
+    if val_fraction <= 0 or len(files) < 2:
+        return files, []
+    n_val = min(len(files) - 1, max(1, round(val_fraction * len(files))))
+    ranked = sorted(files, key=lambda f: (zlib.crc32(f.name.encode()), f.name))
+    val = set(ranked[:n_val])
+    return [f for f in files if f not in val], [f for f in files if f in val]
+
+
+def balanced_pairs(pos: np.ndarray, neg: np.ndarray, count: int, rng: np.random.Generator):
+    """Draw ``count`` pairs, half positive and half negative where both exist.
+
+    pos: (Np, 2, 3), neg: (Nn, 2, 3). A class with fewer pairs than its share
+    is drawn with replacement; a scene with one class gives all from it.
+    Returns pairs (count, 2, 3) float32 and labels (count,) float32 (1 = positive).
+    """
+    n_pos = count // 2 if len(neg) else count
+    n_pos = n_pos if len(pos) else 0
+    parts, labels = [], []
+    for source, n, label in ((pos, n_pos, 1.0), (neg, count - n_pos, 0.0)):
+        if n:
+            idx = rng.choice(len(source), size=n, replace=len(source) < n)
+            parts.append(source[idx])
+            labels.append(np.full(n, label, dtype=np.float32))
+    return np.concatenate(parts).astype(np.float32), np.concatenate(labels)
+
+
+def augment(volume: np.ndarray, pairs: np.ndarray, turns: int, flip_x: bool, flip_y: bool):
+    """Turn a volume and its pairs by ``turns`` x 90 degrees about z, then flip x and/or y.
+
+    volume: (nx, ny, nz); pairs: (..., 3) continuous voxel coordinates. A turn
+    needs nx == ny. The turn maps voxel (i, j) to (n - 1 - j, i) (np.rot90 on
+    axes (0, 1)); a flip of x maps i to nx - 1 - i. Returns new arrays.
+    """
+    nx, ny = volume.shape[:2]
+    if turns % 4 and nx != ny:
+        raise ValueError(f"a 90-degree turn needs a square xy grid, got {nx} x {ny}")
+    u = np.array(pairs, dtype=np.float32)
+    for _ in range(turns % 4):
+        volume = np.rot90(volume, 1, axes=(0, 1))
+        u = np.stack([nx - 1 - u[..., 1], u[..., 0], u[..., 2]], axis=-1)
+    if flip_x:
+        volume = volume[::-1]
+        u[..., 0] = nx - 1 - u[..., 0]
+    if flip_y:
+        volume = volume[:, ::-1]
+        u[..., 1] = ny - 1 - u[..., 1]
+    return np.ascontiguousarray(volume), u
+
+
+class SceneVolumes(Dataset):
+    """Samples ``{"tsdf": (1, nx, ny, nz), "pairs": (P, 2, 3), "labels": (P,), "index": ()}``.
+
+    files: scene files; pairs_per_volume: P; augment: random turns (square xy
+    grid) and flips; seed: see the module docstring; shape: (nx, ny, nz) every
+    volume must have, if given. Missing or corrupt files raise InputError
+    naming the file when the dataset is built.
+    """
+
+    def __init__(self, files: list[Path], pairs_per_volume: int, augment: bool = False, seed: int = 0,
+                 shape: tuple[int, int, int] | None = None):
+        self.files = [Path(f) for f in files]
+        self.shape = tuple(shape) if shape is not None else None
+        self.items = [(f, n) for f in self.files for n in scene_volume_keys(f)]
+        self.pairs_per_volume = pairs_per_volume
+        self.augment = augment
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Pairs and augmentation of epoch ``epoch`` (call before iterating)."""
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, idx: int) -> dict:
+        path, n = self.items[idx]
+        try:
+            volume, pos, neg, _ = read_scene_volume(path, n)
+        except OSError as exc:
+            raise InputError(f"{path}: corrupt scene file, cannot read tsdf/{n} ({exc})") from None
+        if self.shape is not None and volume.shape != self.shape:
+            raise InputError(f"{path}: tsdf/{n} has shape {list(volume.shape)}, expected {list(self.shape)} "
+                             "like the other scenes")
+        if len(pos) + len(neg) == 0:
+            raise InputError(f"{path}: scene has no contact pairs")
+        rng = np.random.default_rng([self.seed, self.epoch, idx])
+        pairs, labels = balanced_pairs(pos, neg, self.pairs_per_volume, rng)
+        if self.augment:
+            square = volume.shape[0] == volume.shape[1]
+            turns = int(rng.integers(4)) if square else 0
+            flip_x, flip_y = (bool(b) for b in rng.integers(2, size=2))
+            volume, pairs = augment(volume, pairs, turns, flip_x, flip_y)
+        return {"tsdf": torch.from_numpy(volume)[None], "pairs": torch.from_numpy(pairs),
+                "labels": torch.from_numpy(labels), "index": idx}

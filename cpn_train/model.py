@@ -1,0 +1,183 @@
+"""The Contact-Point Network (CPN): a 3D encoder-decoder over the TSDF and a pair classifier.
+
+The volume goes through stride-2 convolution blocks (the encoder) and back up
+through decoder levels that join the encoder output of the same resolution
+(a U-Net). For each contact of a pair, features are read from the finest
+``feature_levels`` decoder levels by trilinear interpolation; the two
+contacts' features are concatenated and an MLP gives one logit per pair.
+
+Coordinates. A contact is a continuous voxel coordinate u of the input grid
+(DESIGN.md section 3: integer u is a voxel centre; index order (i, j, k) =
+(x, y, z) of the volume array). A kernel-3, stride-2, padding-1 convolution
+centres output voxel j on input voxel 2j, and the decoder's upsampling keeps
+that alignment, so voxel j of a level with accumulated stride s sits on input
+voxel s * j and u maps to the level coordinate ``c = u / s`` (see
+:func:`level_coordinate`; the ``(u + 0.5) / s - 0.5`` of a pooled, cell-aligned
+grid would be off by (s - 1) / 2 input voxels here).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from cpn_data.config import ModelConfig
+
+
+def level_coordinate(u: torch.Tensor, stride: int) -> torch.Tensor:
+    """Continuous voxel coordinate u of the input grid -> coordinate of a level with accumulated ``stride``.
+
+    Voxel j of the level is centred on input voxel ``stride * j`` (kernel-3,
+    stride-2, padding-1 convolutions), so the map is ``u / stride``.
+    """
+    return u / stride
+
+
+def sample_features(feat: torch.Tensor, u: torch.Tensor, stride: int = 1) -> torch.Tensor:
+    """Trilinear read of a feature volume at contacts.
+
+    feat: (B, C, nx, ny, nz) features of a level with accumulated ``stride``.
+    u: (B, M, 3) continuous voxel coordinates (i, j, k) of the input grid.
+    Returns (B, M, C). At integer level coordinates the result is the voxel's
+    feature exactly; between voxels, the trilinear blend; outside, the border
+    value.
+    """
+    B, C = feat.shape[:2]
+    u = u.float()
+    n = torch.tensor(feat.shape[2:], dtype=torch.float32, device=u.device)
+    c = level_coordinate(u, stride)
+    # align_corners=True maps -1 / +1 to the centres of the first / last voxel, i.e. c = 0 / n - 1
+    g = 2 * c / (n - 1).clamp(min=1) - 1  # (B, M, 3) in (i, j, k) order
+    g = g.flip(-1).reshape(B, 1, 1, -1, 3).float()  # grid_sample wants (x=W=k, y=H=j, z=D=i)
+    # float32 even under autocast: a bfloat16 grid would be off by up to half a voxel at 128 voxels
+    out = F.grid_sample(feat.float(), g, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.view(B, C, -1).transpose(1, 2)  # (B, M, C)
+
+
+def upsample_to(x: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
+    """Double the resolution of (B, C, n...) keeping voxel j on fine voxel 2j, to ``size`` (2n - 1 or 2n).
+
+    Fine voxel i reads coarse coordinate i / 2 (linear interpolation); a fine
+    size of 2n needs one voxel past the last coarse centre, which repeats the border.
+    """
+    pad = []
+    for want, have in zip(reversed(size), reversed(x.shape[2:])):
+        if want not in (2 * have - 1, 2 * have):
+            raise ValueError(f"cannot upsample {tuple(x.shape[2:])} to {tuple(size)}")
+        pad += [0, want - (2 * have - 1)]
+    if any(pad):
+        x = F.pad(x, pad, mode="replicate")  # on the coarse grid: 8x less memory than on the fine one
+    x = F.interpolate(x, size=tuple(2 * m - 1 for m in x.shape[2:]), mode="trilinear", align_corners=True)
+    return x[(..., *(slice(0, n) for n in size))]
+
+
+class ConvBlock3D(nn.Module):
+    """Conv3d (kernel 3, padding 1), optional GroupNorm, optional LeakyReLU (the paper's figure 3)."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1, groups: int = 0, slope: float | None = 0.01):
+        super().__init__()
+        self.conv = nn.Conv3d(cin, cout, kernel_size=3, stride=stride, padding=1, bias=groups == 0)
+        self.norm = nn.GroupNorm(groups, cout) if groups else nn.Identity()
+        self.act = nn.LeakyReLU(slope, inplace=True) if slope is not None else nn.Identity()
+
+    def forward(self, x):
+        return self.act(self.norm(self.conv(x)))  # (B, cout, ceil(n / stride)...)
+
+
+class MLPBlock(nn.Module):
+    """Linear and LeakyReLU over the last axis."""
+
+    def __init__(self, cin: int, cout: int, slope: float = 0.01):
+        super().__init__()
+        self.fc = nn.Linear(cin, cout)
+        self.act = nn.LeakyReLU(slope, inplace=True)
+
+    def forward(self, x):
+        return self.act(self.fc(x))
+
+
+class Encoder(nn.Module):
+    """Optional full-resolution stem, then stride-2 levels; returns every level's output, fine to coarse."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        g, a = cfg.groups, cfg.slope
+        self.stem = ConvBlock3D(1, cfg.stem, 1, g, a) if cfg.stem else None
+        cin = cfg.stem or 1
+        self.levels = nn.ModuleList()
+        for cout in cfg.encoder:
+            blocks = [ConvBlock3D(cin, cout, 2, g, a)] + [ConvBlock3D(cout, cout, 1, g, a) for _ in range(cfg.blocks)]
+            self.levels.append(nn.Sequential(*blocks))
+            cin = cout
+
+    def forward(self, x):
+        outs = [self.stem(x) if self.stem is not None else x]  # stride 1: the stem, or the TSDF itself
+        for level in self.levels:
+            outs.append(level(outs[-1]))  # (B, C_l, n / 2**l...)
+        return outs
+
+
+class Decoder(nn.Module):
+    """Each level doubles the resolution, joins the encoder output of that resolution, and convolves."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        skips = [cfg.stem or 1] + list(cfg.encoder)  # encoder widths by level, stride 1 first
+        cin = cfg.encoder[-1]
+        self.levels = nn.ModuleList()
+        for l, cout in enumerate(cfg.decoder):
+            skip = skips[len(cfg.encoder) - 1 - l]
+            self.levels.append(ConvBlock3D(cin + skip, cout, 1, cfg.groups, cfg.slope))
+            cin = cout
+
+    def forward(self, enc):
+        x = enc[-1]
+        outs = []
+        for l, level in enumerate(self.levels):
+            skip = enc[-2 - l]
+            x = torch.cat([upsample_to(x, skip.shape[2:]), skip], dim=1)  # (B, C + C_skip, 2n...)
+            x = level(x)
+            outs.append(x)
+        return outs  # coarse to fine
+
+
+class CPN(nn.Module):
+    """Contact-Point Network: logit of a contact pair being a good grasp, given the TSDF."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.decoder = Decoder(cfg)
+        E, L = len(cfg.encoder), cfg.feature_levels
+        self.strides = [2 ** (E - 1 - l) for l in range(len(cfg.decoder))][-L:]  # of the levels read
+        widths = [2 * cfg.feature_dim] + list(cfg.mlp)
+        self.mlp = nn.Sequential(*[MLPBlock(a, b, cfg.slope) for a, b in zip(widths[:-1], widths[1:])])
+        self.head = nn.Linear(widths[-1], 1)
+
+    def encode(self, tsdf: torch.Tensor) -> list[torch.Tensor]:
+        """tsdf: (B, 1, nx, ny, nz) -> the feature volumes read at contacts, coarse to fine."""
+        if tsdf.ndim != 5 or tsdf.shape[1] != 1:
+            raise ValueError(f"tsdf must be (B, 1, nx, ny, nz), got {tuple(tsdf.shape)}")
+        return self.decoder(self.encoder(tsdf))[-self.cfg.feature_levels:]
+
+    def classify(self, feats: list[torch.Tensor], pairs: torch.Tensor) -> torch.Tensor:
+        """feats from :meth:`encode`; pairs: (B, P, 2, 3) continuous voxel coordinates -> logits (B, P)."""
+        B = feats[0].shape[0]
+        if pairs.ndim != 4 or pairs.shape[0] != B or pairs.shape[2:] != (2, 3):
+            raise ValueError(f"pairs must be (B={B}, P, 2, 3), got {tuple(pairs.shape)}")
+        P = pairs.shape[1]
+        u = pairs.reshape(B, 2 * P, 3).float()
+        f = torch.cat([sample_features(x, u, s) for x, s in zip(feats, self.strides)], dim=-1)  # (B, 2P, F)
+        f = f.view(B, P, 2, -1)  # (B, P, 2, F)
+        logit = self.head(self.mlp(f.flatten(2)))  # (B, P, 1)
+        if self.cfg.symmetric:
+            logit = 0.5 * (logit + self.head(self.mlp(f.flip(2).flatten(2))))
+        return logit.squeeze(-1).float()  # (B, P)
+
+    def forward(self, tsdf: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+        """tsdf: (B, 1, nx, ny, nz) float; pairs: (B, P, 2, 3) continuous voxel coordinates -> logits (B, P).
+
+        sigmoid(logits) is the score of each pair.
+        """
+        return self.classify(self.encode(tsdf), pairs)

@@ -1,0 +1,252 @@
+"""The training loop of ``cpn train``: one process, or one per GPU under ``torchrun``.
+
+    train(cfg, data, run)  ->  RUN/checkpoints/{last,best}.pt, RUN/metrics.jsonl, RUN/curves.png
+
+Under ``torchrun`` (WORLD_SIZE > 1) the same code runs in every process:
+DistributedDataParallel averages the gradients, each process loads its share
+of every batch (DistributedSampler, also used with one process), validation
+is split over the processes and gathered, and only rank 0 writes files.
+``cfg.train.batch_size`` is the batch of one step over all processes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Subset
+from torch.utils.data.distributed import DistributedSampler
+from tqdm import tqdm
+
+from cpn_data.config import Config, TsdfConfig, config_from_dict
+from cpn_data.errors import ConfigError, CpnError
+from cpn_data.store import read_scene
+from cpn_train.checkpoint import load_checkpoint, save_checkpoint, unwrap
+from cpn_train.dataset import SceneVolumes, scene_files, split_scenes
+from cpn_train.metrics import binary_metrics, json_safe, plot_curves
+from cpn_train.model import CPN
+
+
+def _device(name: str | None) -> torch.device:
+    if name is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name not in ("cpu", "cuda"):
+        raise CpnError(f"--device must be cpu or cuda, got '{name}'")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise CpnError("--device cuda: no CUDA device is available")
+    return torch.device(name)
+
+
+def _data_grid(path: Path, tsdf: TsdfConfig) -> TsdfConfig:
+    """The TSDF settings of the training data: the scene's stored settings, its grid attributes and shape."""
+    scene = read_scene(path)
+    stored = scene.config.get("tsdf") if isinstance(scene.config, dict) else None
+    if isinstance(stored, dict):
+        try:
+            tsdf = config_from_dict({"tsdf": stored}).tsdf
+        except ConfigError:
+            pass  # settings of another version; the grid attributes below still hold
+    return dataclasses.replace(tsdf, shape=tuple(int(n) for n in scene.shape), voxel_size=scene.voxel_size,
+                               origin=tuple(float(v) for v in scene.origin), truncation=scene.truncation)
+
+
+def _rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(legacy=False),
+             "python": random.getstate()}
+    state["numpy"]["state"]["key"] = state["numpy"]["state"]["key"].tolist()  # plain values: weights_only loads
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    numpy_state = dict(state["numpy"], state=dict(state["numpy"]["state"]))
+    numpy_state["state"]["key"] = np.asarray(numpy_state["state"]["key"], dtype=np.uint32)
+    np.random.set_state(numpy_state)
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    """sha256 of the weights (names and bytes in state_dict order): equal digests, equal weights."""
+    h = hashlib.sha256()
+    for name, value in unwrap(model).state_dict().items():
+        h.update(name.encode())
+        h.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _loader(dataset, batch: int, workers: int, sampler=None, cuda: bool = False) -> DataLoader:
+    return DataLoader(dataset, batch_size=batch, sampler=sampler, shuffle=False, num_workers=workers,
+                      pin_memory=cuda, drop_last=False)
+
+
+@torch.no_grad()
+def evaluate(model: CPN, loader: DataLoader, device: torch.device, amp_dtype, pos_weight: float) -> dict:
+    """Validation metrics of ``model`` over ``loader``, gathered over all processes."""
+    model.eval()
+    logits, labels = [], []
+    for batch in loader:
+        with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+            out = model(batch["tsdf"].to(device, non_blocking=True), batch["pairs"].to(device, non_blocking=True))
+        logits.append(out.float().cpu().numpy().ravel())
+        labels.append(batch["labels"].numpy().ravel())
+    part = (np.concatenate(logits) if logits else np.zeros(0), np.concatenate(labels) if labels else np.zeros(0))
+    parts = [part]
+    if dist.is_initialized():
+        parts = [None] * dist.get_world_size()
+        dist.all_gather_object(parts, part)
+    return binary_metrics(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), pos_weight)
+
+
+def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str | None = None) -> dict:
+    """Train the CPN on ``data`` (a folder with scenes/*.h5, or the scenes folder) into ``run``.
+
+    Writes RUN/config.json, RUN/checkpoints/{last,best}.pt (best by validation
+    average precision), RUN/metrics.jsonl (one line per epoch), RUN/curves.png.
+    ``resume`` continues from RUN/checkpoints/last.pt. Returns a summary dict.
+    """
+    t_start = time.perf_counter()
+    tc = cfg.train
+    run = Path(run)
+    ckpt_dir = run / "checkpoints"
+    last_path, best_path, metrics_path = ckpt_dir / "last.pt", ckpt_dir / "best.pt", run / "metrics.jsonl"
+    if last_path.exists() and not resume:
+        raise CpnError(f"{run}: holds a training run already; pass --resume to continue it or pick another --run")
+    dev = _device(device)
+
+    # data: split by scene; every file is checked here, before any process group exists
+    files = scene_files(data)
+    train_files, val_files = split_scenes(files, tc.val_fraction)
+    tsdf_cfg = _data_grid(files[0], cfg.tsdf)
+    train_set = SceneVolumes(train_files, tc.pairs_per_volume, tc.augment, tc.seed, tsdf_cfg.shape)
+    val_set = SceneVolumes(val_files or train_files, tc.pairs_per_volume, False, tc.seed, tsdf_cfg.shape)
+
+    # processes: torchrun sets WORLD_SIZE, RANK and LOCAL_RANK
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    own_group = world > 1 and not dist.is_initialized()
+    if world > 1:
+        if dev.type == "cuda":
+            dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            torch.cuda.set_device(dev)
+        if own_group:
+            dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    main = rank == 0
+    try:
+        # model, optimizer, schedule; a resumed run takes all of them from last.pt
+        state = load_checkpoint(last_path) if resume and last_path.exists() else None
+        model_cfg = config_from_dict({"model": state["config"]["model"]}).model if state else cfg.model
+        torch.manual_seed(tc.seed)
+        model = CPN(model_cfg).to(dev)
+        optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+        scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=tc.lr_decay)
+        amp_dtype = None
+        if dev.type == "cuda" and tc.amp:
+            amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        scaler = torch.amp.GradScaler(dev.type, enabled=amp_dtype == torch.float16)
+        start, best, rows = 0, -float("inf"), []
+        if state:
+            ts = state["train_state"]
+            model.load_state_dict(state["model"])
+            optimizer.load_state_dict(ts["optimizer"])
+            scheduler.load_state_dict(ts["scheduler"])
+            scaler.load_state_dict(ts["scaler"])
+            _set_rng_state(ts["rng"])
+            start, best = int(state["epoch"]), float(ts["best"])
+            if metrics_path.exists():
+                rows = [r for r in map(json.loads, metrics_path.read_text().splitlines()) if r["epoch"] <= start]
+        net = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None) \
+            if dist.is_initialized() else model
+
+        per_rank = max(1, tc.batch_size // world)
+        sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=tc.seed)
+        val_loader = _loader(Subset(val_set, range(rank, len(val_set), world)), per_rank, tc.num_workers,
+                             cuda=dev.type == "cuda")
+        pos_weight = torch.tensor(tc.pos_weight, device=dev)
+        if main:
+            run.mkdir(parents=True, exist_ok=True)
+            (run / "config.json").write_text(json.dumps(cfg.to_dict() | {"model": dataclasses.asdict(model_cfg),
+                                                                          "tsdf": dataclasses.asdict(tsdf_cfg)},
+                                                        indent=1))
+            metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+            if not val_files:
+                tqdm.write(f"note: {len(files)} scene(s), none held out: validating on the training scenes")
+        metrics = rows[-1] if rows else {}
+
+        for epoch in range(start, tc.epochs):
+            # one pass over the training scenes
+            t0 = time.perf_counter()
+            sampler.set_epoch(epoch)
+            train_set.set_epoch(epoch)
+            net.train()
+            loss_sum, correct, seen = 0.0, 0, 0
+            bar = tqdm(_loader(train_set, per_rank, tc.num_workers, sampler, dev.type == "cuda"),
+                       desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not main, leave=False)
+            for batch in bar:
+                tsdf = batch["tsdf"].to(dev, non_blocking=True)  # (B, 1, nx, ny, nz)
+                pairs = batch["pairs"].to(dev, non_blocking=True)  # (B, P, 2, 3)
+                labels = batch["labels"].to(dev, non_blocking=True)  # (B, P)
+                with torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                    logits = net(tsdf, pairs)  # (B, P)
+                loss = F.binary_cross_entropy_with_logits(logits.float(), labels, pos_weight=pos_weight)
+                optimizer.zero_grad(set_to_none=True)
+                scaler.scale(loss).backward()
+                scaler.step(optimizer)
+                scaler.update()
+                loss_sum += loss.item() * len(tsdf)
+                correct += int(((logits > 0) == (labels > 0.5)).sum())
+                seen += len(tsdf)
+                bar.set_postfix(loss=f"{loss_sum / seen:.4f}")
+            scheduler.step()
+            t_train = time.perf_counter() - t0
+
+            # validation, gathered over all processes
+            val = evaluate(unwrap(net), val_loader, dev, amp_dtype, tc.pos_weight)
+            totals = torch.tensor([loss_sum, correct, seen], dtype=torch.float64, device=dev)
+            if dist.is_initialized():
+                dist.all_reduce(totals)
+            metrics = {"epoch": epoch + 1, "train_loss": totals[0].item() / max(totals[2].item(), 1),
+                       "train_accuracy": totals[1].item() / max(totals[2].item() * tc.pairs_per_volume, 1),
+                       **{f"val_{k}": v for k, v in val.items()}, "lr": optimizer.param_groups[0]["lr"],
+                       "samples_per_s": totals[2].item() / t_train, "seconds": time.perf_counter() - t0}
+            metrics = json_safe(metrics)
+            score = val["ap"] if np.isfinite(val["ap"]) else -val["loss"]
+            is_best, best = score > best, max(best, score)
+
+            # checkpoints and records, written once (rank 0)
+            if main:
+                if is_best:
+                    save_checkpoint(best_path, net, tsdf_cfg, epoch + 1, metrics)
+                train_state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                               "scaler": scaler.state_dict(), "rng": _rng_state(), "best": best,
+                               "train_config": dataclasses.asdict(tc)}
+                save_checkpoint(last_path, net, tsdf_cfg, epoch + 1, metrics, train_state)
+                rows.append(metrics)
+                with metrics_path.open("a") as f:
+                    f.write(json.dumps(metrics) + "\n")
+                plot_curves(rows, run / "curves.png")
+                tqdm.write(f"epoch {epoch + 1}/{tc.epochs}: train loss {metrics['train_loss']:.4f}, "
+                           f"val loss {val['loss']:.4f}, acc {val['accuracy']:.3f}, AP {val['ap']:.3f}")
+
+        if dist.is_initialized():
+            dist.barrier()
+        return {"run": str(run), "epochs": metrics.get("epoch", start), "last": metrics,
+                "best_checkpoint": str(best_path), "last_checkpoint": str(last_path),
+                "train_scenes": len(train_files), "val_scenes": len(val_files), "train_samples": len(train_set),
+                "val_samples": len(val_set), "device": str(dev), "world_size": world, "rank": rank,
+                "weights_sha256": weights_digest(net), "seconds": round(time.perf_counter() - t_start, 2)}
+    finally:
+        if own_group:
+            dist.destroy_process_group()

@@ -1,0 +1,50 @@
+"""cpn_train/checkpoint.py: save <-> load round trip, self-contained settings, bad files."""
+import dataclasses
+
+import pytest
+import torch
+
+from cpn_data.config import TsdfConfig
+from cpn_data.errors import InputError
+from cpn_train.checkpoint import load_checkpoint, load_model, save_checkpoint
+from cpn_train.model import CPN
+
+from tests.train.train_fixtures import TINY_MODEL
+
+
+def test_round_trip_gives_identical_outputs(tmp_path):
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(TINY_MODEL, mlp=(8, 4), symmetric=False)
+    model = CPN(cfg).eval()
+    tsdf_cfg = TsdfConfig(shape=(12, 10, 8), voxel_size=0.004)
+    save_checkpoint(tmp_path / "m.pt", model, tsdf_cfg, epoch=7, metrics={"val_ap": 0.5})
+    loaded, meta = load_model(tmp_path / "m.pt")
+    assert meta["model_config"] == cfg and meta["tsdf_config"] == tsdf_cfg
+    assert meta["epoch"] == 7 and meta["metrics"] == {"val_ap": 0.5}
+    assert not loaded.training
+    tsdf = torch.rand(2, 1, 12, 10, 8) * 2 - 1
+    pairs = torch.rand(2, 9, 2, 3) * 7
+    with torch.no_grad():
+        assert torch.equal(loaded(tsdf, pairs), model(tsdf, pairs))
+    assert list(tmp_path.iterdir()) == [tmp_path / "m.pt"]  # no temporary left behind
+    state = torch.load(tmp_path / "m.pt", weights_only=True)  # plain values only
+    assert set(state) == {"format_version", "model", "config", "epoch", "metrics"}
+    assert set(state["config"]) == {"model", "tsdf"}
+
+
+def test_missing_or_bad_checkpoint_names_the_file(tmp_path):
+    with pytest.raises(InputError, match="nothing.pt: checkpoint file not found"):
+        load_model(tmp_path / "nothing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"\x00garbage" * 50)
+    with pytest.raises(InputError, match="junk.pt: not a readable checkpoint"):
+        load_model(tmp_path / "junk.pt")
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    with pytest.raises(InputError, match="other.pt: not a cpn checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    model = CPN(TINY_MODEL)
+    save_checkpoint(tmp_path / "m.pt", model, TsdfConfig(), 1, {})
+    state = torch.load(tmp_path / "m.pt", weights_only=True)
+    state["config"]["model"]["mlp"] = [99]
+    torch.save(state, tmp_path / "mismatch.pt")
+    with pytest.raises(InputError, match="mismatch.pt: weights do not match"):
+        load_model(tmp_path / "mismatch.pt")

@@ -1,0 +1,124 @@
+"""cpn_train/dataset.py: scene discovery, split, balanced pairs, augmentation, samples, bad files."""
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from cpn_data.errors import InputError
+from cpn_data.grid import trilinear
+from cpn_data.store import read_scene
+from cpn_train.dataset import SceneVolumes, augment, balanced_pairs, scene_files, split_scenes
+
+from tests.train.train_fixtures import SHAPE, make_scene, write_scenes
+
+
+def test_scene_files_accepts_the_output_folder_or_its_scenes_folder(scenes, tmp_path):
+    files = scene_files(scenes)
+    assert [f.name for f in files] == [f"scene_{k:03d}.h5" for k in range(4)]
+    assert scene_files(scenes / "scenes") == files
+    with pytest.raises(InputError, match="no scene files"):
+        scene_files(tmp_path)
+    with pytest.raises(InputError, match="missing_dir: data folder not found"):
+        scene_files(tmp_path / "missing_dir")
+
+
+def test_split_is_by_scene_deterministic_and_disjoint(tmp_path):
+    files = [tmp_path / f"s{k:03d}.h5" for k in range(20)]
+    train, val = split_scenes(files, 0.2)
+    assert len(val) == 4 and len(train) == 16
+    assert set(train).isdisjoint(val) and set(train) | set(val) == set(files)
+    assert split_scenes(list(reversed(files)), 0.2) == (train, val)
+    # adding scenes keeps most of the old validation scenes there
+    _, val_more = split_scenes(files + [tmp_path / f"t{k}.h5" for k in range(5)], 0.2)
+    assert len(set(val) & set(val_more)) >= 3
+    assert split_scenes(files[:3], 0.1)[1] != []  # at least one held out
+    assert split_scenes(files[:1], 0.1) == (files[:1], [])
+    assert split_scenes(files, 0.0) == (sorted(files), [])
+
+
+def test_balanced_pairs():
+    rng = np.random.default_rng(0)
+    pos = np.zeros((5, 2, 3), np.float32) + 1
+    neg = np.zeros((100, 2, 3), np.float32)
+    pairs, labels = balanced_pairs(pos, neg, 32, rng)
+    assert pairs.shape == (32, 2, 3) and labels.shape == (32,)
+    assert labels.sum() == 16 and np.all(pairs[labels == 1] == 1) and np.all(pairs[labels == 0] == 0)
+    pairs, labels = balanced_pairs(pos[:0], neg, 32, rng)  # negatives only
+    assert labels.sum() == 0 and len(pairs) == 32
+    pairs, labels = balanced_pairs(pos, neg[:0], 31, rng)  # positives only
+    assert labels.sum() == 31
+    _, labels = balanced_pairs(pos, neg, 7, rng)
+    assert labels.sum() == 3
+
+
+def test_augmentation_moves_volume_and_pairs_together():
+    rng = np.random.default_rng(3)
+    sc = make_scene(rng, shape=(16, 16, 10))
+    volume = sc.tsdf_clean + rng.normal(0, 0.1, sc.tsdf_clean.shape).astype(np.float32)  # no symmetry
+    u = rng.uniform(0, [15, 15, 9], size=(40, 2, 3)).astype(np.float32)
+    before = trilinear(volume, u.reshape(-1, 3))
+    results = set()
+    for turns, fx, fy in itertools.product(range(4), (False, True), (False, True)):
+        v2, u2 = augment(volume, u, turns, fx, fy)
+        assert v2.shape == volume.shape and v2.flags.c_contiguous and u2.shape == u.shape
+        np.testing.assert_allclose(trilinear(v2, u2.reshape(-1, 3)), before, atol=1e-5)
+        results.add(v2.tobytes())
+    assert len(results) == 8  # the 8 symmetries of the square, each once
+    # known answer: one turn sends voxel (i, j, k) to (n - 1 - j, i, k)
+    v2, u2 = augment(volume, np.array([[2.0, 7.0, 3.0]]), 1, False, False)
+    np.testing.assert_array_equal(u2, [[8.0, 2.0, 3.0]])
+    assert v2[8, 2, 3] == volume[2, 7, 3]
+    _, u2 = augment(volume, np.array([[2.0, 7.0, 3.0]]), 0, True, True)
+    np.testing.assert_array_equal(u2, [[13.0, 8.0, 3.0]])
+    with pytest.raises(ValueError, match="square"):
+        augment(np.zeros((4, 5, 3)), u, 1, False, False)
+
+
+def test_samples_are_deterministic_per_epoch_and_hold_the_scene(scenes):
+    files = scene_files(scenes)
+    ds = SceneVolumes(files, 16, augment=True, seed=5, shape=SHAPE)
+    assert len(ds) == 8  # four scenes with two volumes each
+    s = ds[3]
+    assert s["tsdf"].shape == (1, *SHAPE) and s["tsdf"].dtype == torch.float32
+    assert s["pairs"].shape == (16, 2, 3) and s["labels"].tolist() == [1.0] * 8 + [0.0] * 8
+    again = SceneVolumes(files, 16, augment=True, seed=5)[3]
+    assert all(torch.equal(s[k], again[k]) for k in ("tsdf", "pairs", "labels"))
+    ds.set_epoch(1)
+    assert not torch.equal(ds[3]["pairs"], s["pairs"])
+    # without augmentation, a sample's pairs are the scene's own pairs
+    sc = read_scene(files[1])
+    plain = SceneVolumes(files, 16, augment=False)[2]  # scene 1, first volume
+    np.testing.assert_array_equal(plain["tsdf"][0].numpy(), sc.tsdf[min(sc.tsdf)])
+    stored = {tuple(p.ravel()) for p in np.concatenate([sc.pos, sc.neg])}
+    assert all(tuple(p.ravel()) in stored for p in plain["pairs"].numpy())
+    # contacts of positives lie on the surface of the clean TSDF, before and after augmentation
+    for sample in (s, plain):
+        on = sample["pairs"][sample["labels"] == 1].reshape(-1, 3).numpy()
+        assert np.abs(trilinear(sample["tsdf"][0].numpy(), on)).max() < 0.3
+
+
+def test_corrupt_or_missing_scene_file_names_it(tmp_path):
+    good = write_scenes(tmp_path / "data", 1)[0]
+    bad = tmp_path / "data" / "scenes" / "broken.h5"
+    bad.write_bytes(b"not an hdf5 file at all" * 10)
+    with pytest.raises(InputError, match="broken.h5: not a readable HDF5 scene file"):
+        SceneVolumes(scene_files(tmp_path / "data"), 8)
+    with pytest.raises(InputError, match="gone.h5: scene file not found"):
+        SceneVolumes([good, tmp_path / "gone.h5"], 8)
+    # a readable file whose volume has another grid
+    other = write_scenes(tmp_path / "other", 1, shape=(20, 20, 12))[0]
+    with pytest.raises(InputError, match=r"scene_000.h5: tsdf/2 has shape \[20, 20, 12\], expected"):
+        SceneVolumes([other], 8, shape=SHAPE)[0]
+
+
+def test_dataloader_workers_give_the_same_batches(scenes):
+    from torch.utils.data import DataLoader
+
+    ds = SceneVolumes(scene_files(scenes), 16, augment=True, seed=1)
+    ds.set_epoch(3)  # the epoch reaches the worker processes
+    one = list(DataLoader(ds, batch_size=3, num_workers=0))
+    two = list(DataLoader(ds, batch_size=3, num_workers=2))
+    assert len(one) == len(two) == 3
+    for a, b in zip(one, two):
+        assert all(torch.equal(a[k], b[k]) for k in ("tsdf", "pairs", "labels", "index"))

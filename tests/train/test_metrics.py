@@ -1,0 +1,44 @@
+"""cpn_train/metrics.py: average precision, binary metrics, BCE, curves."""
+import math
+
+import numpy as np
+import torch
+
+from cpn_train.metrics import average_precision, bce_with_logits, binary_metrics, json_safe, plot_curves
+
+
+def test_average_precision_known_answers():
+    # ranks 1 and 3 positive: precisions 1 and 2/3 at recalls 0.5 and 1
+    assert math.isclose(average_precision([0.9, 0.8, 0.7, 0.6], [1, 0, 1, 0]), (1 + 2 / 3) / 2)
+    assert average_precision([0.9, 0.8, 0.7], [1, 1, 0]) == 1.0
+    assert math.isclose(average_precision([0.1, 0.2, 0.9], [1, 1, 0]), (1 / 2 + 2 / 3) / 2)
+    # a tie between a positive and a negative is one threshold: precision 1/2 at recall 1
+    assert average_precision([0.5, 0.5], [1, 0]) == 0.5
+    assert math.isnan(average_precision([0.5, 0.2], [0, 0]))
+
+
+def test_average_precision_of_random_scores_is_the_positive_rate():
+    rng = np.random.default_rng(0)
+    labels = rng.random(20000) < 0.3
+    assert abs(average_precision(rng.random(20000), labels) - labels.mean()) < 0.02
+
+
+def test_binary_metrics_known_answer_and_bce_matches_torch():
+    logits = np.array([2.0, -1.0, 0.5, -3.0, 1.0])
+    labels = np.array([1, 1, 0, 0, 1])
+    m = binary_metrics(logits, labels, pos_weight=2.0)
+    assert m["accuracy"] == 3 / 5 and m["precision"] == 2 / 3 and m["recall"] == 2 / 3
+    want = torch.nn.functional.binary_cross_entropy_with_logits(
+        torch.tensor(logits), torch.tensor(labels, dtype=torch.float64), pos_weight=torch.tensor(2.0))
+    assert math.isclose(m["loss"], want.item(), rel_tol=1e-12)
+    assert math.isclose(m["ap"], (1 + 1 + 3 / 4) / 3)  # positives at ranks 1, 2 and 4
+    assert np.all(np.isfinite(bce_with_logits(np.array([-800.0, 800.0]), np.array([1, 0]))))
+    assert json_safe({"a": float("nan"), "b": 1.0}) == {"a": None, "b": 1.0}
+
+
+def test_plot_curves_writes_a_png(tmp_path):
+    rows = [{"epoch": e, "train_loss": 1 / e, "val_loss": 1.2 / e, "val_accuracy": 0.5, "val_precision": None,
+             "val_recall": 0.4, "val_ap": 0.6} for e in (1, 2, 3)]
+    plot_curves(rows, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert list(tmp_path.iterdir()) == [tmp_path / "curves.png"]

@@ -1,0 +1,141 @@
+"""cpn_train/train.py and `cpn train`: learning, outputs, exact resume, torchrun, errors."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+from typer.testing import CliRunner
+
+from cli import app
+from cpn_data.config import PROJECT_ROOT, load_config
+from cpn_data.errors import CpnError
+from cpn_train.checkpoint import load_checkpoint, load_model
+from cpn_train.dataset import SceneVolumes, scene_files
+from cpn_train.model import CPN
+from cpn_train.train import train
+
+from tests.train.train_fixtures import SHAPE, TINY_MODEL, VOXEL, tiny_config, write_scenes
+
+METRIC_KEYS = {"epoch", "train_loss", "train_accuracy", "val_loss", "val_accuracy", "val_precision", "val_recall",
+               "val_ap", "lr", "samples_per_s", "seconds"}
+
+
+def _rows(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_the_model_overfits_a_tiny_dataset(scenes):
+    torch.manual_seed(0)
+    ds = SceneVolumes(scene_files(scenes)[:2], 64, augment=False, seed=0)
+    batch = [ds[i] for i in range(len(ds))]  # 4 volumes, 256 pairs
+    tsdf = torch.stack([b["tsdf"] for b in batch])
+    pairs = torch.stack([b["pairs"] for b in batch])
+    labels = torch.stack([b["labels"] for b in batch])
+    model = CPN(TINY_MODEL)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    accuracy, steps = 0.0, 0
+    while accuracy <= 0.95 and steps < 150:
+        logits = model(tsdf, pairs)
+        loss = F.binary_cross_entropy_with_logits(logits, labels)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        steps += 1
+        accuracy = ((logits.detach() > 0) == (labels > 0.5)).float().mean().item()
+    assert accuracy > 0.95, (steps, accuracy, loss.item())
+    with torch.no_grad():
+        assert ((model(tsdf, pairs) > 0) == (labels > 0.5)).float().mean() > 0.95
+
+
+def test_train_writes_checkpoints_metrics_curves_and_resumes_exactly(scenes, tmp_path):
+    cfg = tiny_config(epochs=2)
+    full = train(cfg, scenes, tmp_path / "full")
+    run = tmp_path / "full"
+    assert {p.name for p in (run / "checkpoints").iterdir()} == {"last.pt", "best.pt"}
+    assert (run / "curves.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((run / "config.json").read_text())["tsdf"]["shape"] == list(SHAPE)
+    rows = _rows(run)
+    assert [r["epoch"] for r in rows] == [1, 2] and all(set(r) == METRIC_KEYS for r in rows)
+    for r in rows:
+        assert 0 <= r["val_accuracy"] <= 1 and 0 <= r["val_ap"] <= 1 and r["val_loss"] > 0
+    assert rows[1]["lr"] == pytest.approx(cfg.train.lr * cfg.train.lr_decay ** 2)
+    assert full["epochs"] == 2 and full["train_scenes"] == 3 and full["val_scenes"] == 1
+    assert full["train_samples"] == 6 and full["val_samples"] == 2
+    # the checkpoint rebuilds the net and the grid from the file alone
+    model, meta = load_model(run / "checkpoints" / "last.pt")
+    assert meta["epoch"] == 2 and meta["model_config"] == TINY_MODEL
+    assert meta["tsdf_config"].shape == SHAPE and meta["tsdf_config"].voxel_size == pytest.approx(VOXEL)
+    assert meta["metrics"]["val_loss"] == pytest.approx(rows[1]["val_loss"])
+    assert load_model(run / "checkpoints" / "best.pt")[1]["epoch"] in (1, 2)
+
+    # one epoch, stop, resume to two: the same weights, optimizer state and records as the full run
+    with pytest.raises(CpnError, match="holds a training run already"):
+        train(cfg, scenes, run)
+    part = tmp_path / "part"
+    train(tiny_config(epochs=1), scenes, part)
+    assert load_checkpoint(part / "checkpoints" / "last.pt")["epoch"] == 1
+    resumed = train(cfg, scenes, part, resume=True)
+    assert resumed["weights_sha256"] == full["weights_sha256"]
+    a = load_checkpoint(run / "checkpoints" / "last.pt")
+    b = load_checkpoint(part / "checkpoints" / "last.pt")
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    opt_a, opt_b = a["train_state"]["optimizer"]["state"], b["train_state"]["optimizer"]["state"]
+    assert all(torch.equal(opt_a[i]["exp_avg_sq"], opt_b[i]["exp_avg_sq"]) for i in opt_a)
+    assert a["train_state"]["scheduler"] == b["train_state"]["scheduler"]
+    drop = ("seconds", "samples_per_s")
+    assert [{k: v for k, v in r.items() if k not in drop} for r in _rows(part)] == \
+           [{k: v for k, v in r.items() if k not in drop} for r in rows]
+    # resuming a finished run changes nothing
+    assert train(cfg, scenes, part, resume=True)["weights_sha256"] == full["weights_sha256"]
+    assert len(_rows(part)) == 2
+
+
+def test_torchrun_two_processes_gives_one_model_and_one_set_of_files(scenes, tiny_toml, tmp_path):
+    run = tmp_path / "ddp"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(Path(__file__).with_name("ddp_worker.py")), str(scenes), str(run), str(tiny_toml)]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    ranks = [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert [s["rank"] for s in ranks] == [0, 1] and all(s["world_size"] == 2 for s in ranks)
+    assert ranks[0]["weights_sha256"] == ranks[1]["weights_sha256"]  # identical weights on both ranks
+    assert {p.name for p in (run / "checkpoints").iterdir()} == {"last.pt", "best.pt"}
+    assert [r["epoch"] for r in _rows(run)] == [1, 2]  # written once, not once per rank
+    # DDP over 2 x 1 volumes takes the same steps as one process over batches of 2
+    single = tmp_path / "single"
+    train(load_config(tiny_toml), scenes, single, device="cpu")
+    a = load_checkpoint(run / "checkpoints" / "last.pt")["model"]
+    b = load_checkpoint(single / "checkpoints" / "last.pt")["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
+    assert _rows(run)[-1]["val_loss"] == pytest.approx(_rows(single)[-1]["val_loss"], rel=1e-4)
+
+
+def test_cli_train_and_its_errors(scenes, tiny_toml, tmp_path):
+    runner = CliRunner()
+    res = runner.invoke(app, ["train", "--data", str(scenes / "scenes"), "--run", str(tmp_path / "run"),
+                              "--epochs", "1", "--config", str(tiny_toml), "--device", "cpu"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout[res.stdout.index("\n{") + 1:])
+    assert summary["epochs"] == 1 and (tmp_path / "run" / "checkpoints" / "best.pt").exists()
+    # a second start without --resume, a folder without scenes, a corrupt scene, a bad device
+    res = runner.invoke(app, ["train", "--data", str(scenes), "--run", str(tmp_path / "run"), "--config",
+                              str(tiny_toml)])
+    assert res.exit_code == 2 and "pass --resume" in res.output
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    res = runner.invoke(app, ["train", "--data", str(empty), "--run", str(tmp_path / "r2")])
+    assert res.exit_code == 2 and "no scene files" in res.output and "Traceback" not in res.output
+    bad = tmp_path / "bad"
+    write_scenes(bad, 2)
+    (bad / "scenes" / "scene_001.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\x00" * 100)  # truncated
+    res = runner.invoke(app, ["train", "--data", str(bad), "--run", str(tmp_path / "r3"), "--config", str(tiny_toml)])
+    assert res.exit_code == 2 and "scene_001.h5: not a readable HDF5 scene file" in res.output
+    assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "r3").exists()
+    res = runner.invoke(app, ["train", "--data", str(scenes), "--run", str(tmp_path / "r4"), "--device", "tpu"])
+    assert res.exit_code == 2 and "--device must be cpu or cuda" in res.output

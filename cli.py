@@ -146,7 +146,7 @@ def _counts(text: Optional[str]) -> Optional[list[int]]:
 @app.command("make-scenes")
 def make_scenes_cmd(
     objects: ObjectsOpt,
-    labels: Annotated[Path, typer.Option("--labels", help="Folder of <object>.h5 labels (OUT/labels of label-meshes).")],
+    labels: Annotated[Path, typer.Option("--labels", help="Folder of <object>.h5 labels (label-meshes' OUT/labels).")],
     out: Annotated[Path, typer.Option("--out", help="Output folder; scenes go to OUT/scenes/.")],
     num_scenes: Annotated[int, typer.Option("--num-scenes", min=1, help="Scenes to make (0 .. M-1).")],
     num_objects: Annotated[Optional[str], typer.Option("--num-objects", help="Object counts cycled over the "

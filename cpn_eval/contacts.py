@@ -1,0 +1,155 @@
+"""Contact sampling on a TSDF: surface points and their opposite contacts.
+
+For every marching-cubes vertex p1 of the smoothed TSDF, the outward normal n1
+is the smoothed TSDF's gradient there (central differences, one voxel either
+side, read trilinearly); the opposite contact p2 is the first point along -n1
+where the smoothed TSDF turns from negative (inside) to positive (free), searched
+at ``detect.ray_steps`` samples between ``detect.ray_min`` and
+``detect.ray_max`` and interpolated linearly between the two samples that
+bracket the crossing. A ray that starts outside (the first sample is not
+negative) or never reaches free space within ``ray_max`` is dropped, so every
+pair is at most the gripper's maximum width wide.
+
+Everything runs in torch on the volume's device except marching cubes
+(scikit-image, on the CPU).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from skimage.measure import marching_cubes
+
+from cpn_data.tsdf import gaussian_smooth
+from cpn_eval.volume import Sampler, Volume
+
+
+@dataclass
+class Contacts:
+    """Contact pairs found on a TSDF; N pairs, torch tensors on the detector's device.
+
+    p1, p2: (N, 3) float32 world frame, metres (p1 the surface vertex, p2 the
+    opposite contact). u1, u2: (N, 3) float32 continuous voxel coordinates of
+    the same points. n1, n2: (N, 3) float32 outward unit normals (TSDF
+    gradient) at p1 and p2, world frame. vertices: (V, 3) float32 world and
+    faces: (F, 3) int64: the marching-cubes surface (all vertices, for drawing).
+    tsdf, smoothed: (nx, ny, nz) float32 input and smoothed TSDF.
+    timings_ms: smoothing, marching_cubes, ray_search.
+    """
+
+    p1: torch.Tensor
+    p2: torch.Tensor
+    u1: torch.Tensor
+    u2: torch.Tensor
+    n1: torch.Tensor
+    n2: torch.Tensor
+    vertices: np.ndarray
+    faces: np.ndarray
+    tsdf: torch.Tensor  # (nx, ny, nz) float32 the input TSDF, on the device of the work
+    smoothed: torch.Tensor  # (nx, ny, nz) float32 after Gaussian smoothing: the surface's source
+    timings_ms: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.p1.shape[0])
+
+    @property
+    def width(self) -> torch.Tensor:
+        """(N,) distance |p2 - p1| in metres."""
+        return torch.linalg.norm(self.p2 - self.p1, dim=-1)
+
+    @property
+    def grasp_vector(self) -> torch.Tensor:
+        """(N, 3) unit vectors (p2 - p1) / |p2 - p1|."""
+        return torch.nn.functional.normalize(self.p2 - self.p1, dim=-1)
+
+    def pairs(self) -> torch.Tensor:
+        """(N, 2, 3) the pairs (u1, u2) in continuous voxel coordinates, as the network takes them."""
+        return torch.stack([self.u1, self.u2], dim=1)
+
+
+def sync_device(device: torch.device) -> None:
+    """Wait for queued CUDA work, so that wall-clock phase times are honest."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _unit(v: torch.Tensor, eps: float = 1e-8) -> tuple[torch.Tensor, torch.Tensor]:
+    n = torch.linalg.norm(v, dim=-1, keepdim=True)
+    return v / n.clamp(min=eps), n[..., 0] > eps
+
+
+def surface_vertices(smoothed: np.ndarray, step: int, k0: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes (level 0) of ``smoothed[:, :, k0:]``.
+
+    Returns vertices (V, 3) float32 in continuous voxel coordinates of the
+    full grid and faces (F, 3) int64; empty arrays when the volume has no
+    zero crossing.
+    """
+    sub = np.ascontiguousarray(smoothed[:, :, k0:])
+    if sub.shape[2] < 2 or not (sub.min() < 0.0 < sub.max()):
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int64)
+    verts, faces, _, _ = marching_cubes(sub, level=0.0, step_size=step, allow_degenerate=False)
+    verts[:, 2] += k0
+    return verts.astype(np.float32), faces.astype(np.int64)
+
+
+def sample_contacts(volume: Volume, cfg, device=None) -> Contacts:
+    """Contact pairs of a TSDF (the detector's first stage).
+
+    volume: :class:`cpn_eval.volume.Volume`. cfg: the full
+    :class:`cpn_data.config.Config` (uses ``cfg.tsdf.smooth_kernel``,
+    ``cfg.tsdf.smooth_sigma2`` and ``cfg.detect``). device: torch device for
+    the work (default: where the TSDF is). Vertices below
+    ``detect.min_contact_z`` (world, metres) are skipped: no grasp centred
+    there clears the table. Returns :class:`Contacts`.
+    """
+    d = cfg.detect
+    grid = volume.grid
+    raw = volume.tensor(device)
+    device = raw.device
+    vs = grid.voxel_size
+    origin = torch.tensor(grid.origin, dtype=torch.float32, device=device)
+    timings = {}
+
+    # 1. Gaussian smoothing
+    t = time.perf_counter()
+    smoothed = gaussian_smooth(raw, cfg.tsdf.smooth_kernel, cfg.tsdf.smooth_sigma2)
+    sync_device(device)
+    timings["smoothing"] = 1e3 * (time.perf_counter() - t)
+
+    # 2. marching cubes, above min_contact_z only
+    t = time.perf_counter()
+    k0 = int(np.clip(np.floor((d.min_contact_z - grid.origin[2]) / vs - 0.5), 0, grid.shape[2] - 1))
+    verts, faces = surface_vertices(smoothed.cpu().numpy(), d.mc_step, k0)
+    u1 = torch.as_tensor(verts, device=device)
+    u1 = u1[grid.origin[2] + (u1[:, 2] + 0.5) * vs >= d.min_contact_z]
+    timings["marching_cubes"] = 1e3 * (time.perf_counter() - t)
+
+    # 3. normals from the TSDF gradient, and the opposite contacts along -n1
+    t = time.perf_counter()
+    sample = Sampler(smoothed)
+    n1, ok = _unit(sample.gradient(u1))
+    u1, n1 = u1[ok], n1[ok]
+    s = torch.linspace(d.ray_min, d.ray_max, d.ray_steps, device=device) / vs  # (S,) voxels along the ray
+    rays = u1[:, None, :] - n1[:, None, :] * s[None, :, None]  # (N, S, 3)
+    val = sample(rays)  # (N, S)
+    free = val >= 0
+    first = torch.argmax(free.to(torch.uint8), dim=1)  # first free sample (0 if none)
+    keep = (val[:, 0] < 0) & free.any(dim=1)
+    u1, n1, val, first = u1[keep], n1[keep], val[keep], first[keep]
+    rows = torch.arange(len(first), device=device)
+    v0, v1 = val[rows, first - 1], val[rows, first]  # bracket: v0 < 0 <= v1
+    depth = s[first - 1] + (v0 / (v0 - v1)) * (s[first] - s[first - 1])  # voxels
+    u2 = u1 - n1 * depth[:, None]
+    n2, ok = _unit(sample.gradient(u2))
+    u1, u2, n1, n2 = u1[ok], u2[ok], n1[ok], n2[ok]
+    p1 = origin + (u1 + 0.5) * vs
+    p2 = origin + (u2 + 0.5) * vs
+    sync_device(device)
+    timings["ray_search"] = 1e3 * (time.perf_counter() - t)
+
+    vertices = (np.asarray(grid.origin) + (verts + 0.5) * vs).astype(np.float32)
+    return Contacts(p1=p1, p2=p2, u1=u1, u2=u2, n1=n1, n2=n2, vertices=vertices, faces=faces,
+                    tsdf=raw, smoothed=smoothed, timings_ms=timings)

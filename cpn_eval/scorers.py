@@ -1,0 +1,123 @@
+"""Pair scorers: one interface, three implementations.
+
+A scorer maps contact pairs on a TSDF to scores in [0, 1], higher is better:
+
+- ``cpn``: the Contact-Point Network from a checkpoint (sigmoid of its logits);
+- ``antipodal``: no learning, how well the two TSDF-gradient normals line up
+  with the contact line (the normal-based baseline of the paper);
+- ``random``: uniform scores from a seeded generator (a lower bound).
+
+``score(tsdf, contacts)`` takes the raw TSDF (the network's input, as in
+training) and :class:`cpn_eval.contacts.Contacts`; everything stays on the
+TSDF's device.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Protocol
+
+import torch
+
+from cpn_data.errors import ConfigError, InputError
+from cpn_eval.contacts import Contacts
+
+SCORERS = ("cpn", "antipodal", "random")
+
+
+class Scorer(Protocol):
+    name: str
+
+    def score(self, tsdf: torch.Tensor, contacts: Contacts) -> torch.Tensor:
+        """tsdf: (nx, ny, nz) float32; returns (N,) float32 scores in [0, 1]."""
+
+
+class AntipodalScorer:
+    """Antipodal quality of the TSDF normals, as the object labels define it.
+
+    With g = (p2 - p1) / |p2 - p1| and outward normals n1, n2, a finger
+    pushing at p1 along g meets the inward normal -n1 at angle a1
+    (cos a1 = -n1 . g), and at p2 along -g meets -n2 at a2 (cos a2 = n2 . g).
+    Score = 1 - max(a1, a2) / (pi / 2), clipped to [0, 1]: 1 when both normals
+    lie on the contact line, 0 when either is 90 degrees or more off (the
+    ``pairs/quality`` of labels/<object>.h5).
+    """
+
+    name = "antipodal"
+
+    def score(self, tsdf: torch.Tensor, contacts: Contacts) -> torch.Tensor:
+        g = contacts.grasp_vector
+        c1 = -(contacts.n1 * g).sum(dim=-1)
+        c2 = (contacts.n2 * g).sum(dim=-1)
+        worst = torch.arccos(torch.minimum(c1, c2).clamp(-1.0, 1.0))  # the larger of the two angles
+        return (1.0 - worst / (math.pi / 2)).clamp(min=0.0, max=1.0)
+
+
+class RandomScorer:
+    """Uniform random scores; ``seed`` makes a run repeatable (one generator per scorer)."""
+
+    name = "random"
+
+    def __init__(self, seed: int = 0):
+        self._gen = torch.Generator().manual_seed(int(seed))
+
+    def score(self, tsdf: torch.Tensor, contacts: Contacts) -> torch.Tensor:
+        return torch.rand(len(contacts), generator=self._gen).to(tsdf.device)
+
+
+class CpnScorer:
+    """The Contact-Point Network: sigmoid of ``CPN.forward(tsdf (1, 1, nx, ny, nz), pairs (1, P, 2, 3))``.
+
+    checkpoint: a ``*.pt`` written by training (loaded with
+    ``cpn_train.checkpoint.load_model``); device: where the model runs.
+    """
+
+    name = "cpn"
+
+    def __init__(self, checkpoint, device="cpu"):
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise InputError(f"{path}: checkpoint not found")
+        from cpn_train.checkpoint import load_model  # lazy: torch model code only when scoring with it
+
+        self.device = torch.device(device)
+        self.model, self.meta = load_model(path, self.device)
+        self.model.eval()
+        # channels-last 3D convolutions are ~40 % faster on the CPU (oneDNN), same values to 1e-5
+        self._format = torch.channels_last_3d if self.device.type == "cpu" else torch.contiguous_format
+        self.model.to(memory_format=self._format)
+        self.checkpoint = str(path)
+
+    def check_volume(self, volume) -> None:
+        """InputError when the volume's voxel size or truncation differ from the training grid's."""
+        tsdf_cfg = self.meta.get("tsdf_config")
+        if tsdf_cfg is None:
+            return
+        for name, have, want in (("voxel_size", volume.grid.voxel_size, tsdf_cfg.voxel_size),
+                                 ("truncation", volume.truncation, tsdf_cfg.truncation)):
+            if abs(have - want) > 1e-3 * want:
+                raise InputError(f"{self.checkpoint}: trained on TSDFs with {name} {want} m, "
+                                 f"the volume has {have} m")
+
+    def score(self, tsdf: torch.Tensor, contacts: Contacts) -> torch.Tensor:
+        if len(contacts) == 0:
+            return torch.zeros(0, device=tsdf.device)
+        with torch.inference_mode():
+            x = tsdf.to(self.device, torch.float32)[None, None]  # (1, 1, nx, ny, nz)
+            x = x.contiguous(memory_format=self._format)
+            pairs = contacts.pairs().to(self.device, torch.float32)[None]  # (1, P, 2, 3)
+            logits = self.model(x, pairs)[0]  # (P,)
+            return torch.sigmoid(logits.float()).to(tsdf.device)
+
+
+def make_scorer(name: str, checkpoint=None, device="cpu", seed: int = 0) -> Scorer:
+    """A scorer by name: ``cpn`` (needs ``checkpoint``), ``antipodal`` or ``random``."""
+    if name == "cpn":
+        if checkpoint is None:
+            raise ConfigError("scorer 'cpn' needs a checkpoint (--checkpoint PT)")
+        return CpnScorer(checkpoint, device)
+    if name == "antipodal":
+        return AntipodalScorer()
+    if name == "random":
+        return RandomScorer(seed)
+    raise ConfigError(f"unknown scorer '{name}': choose one of {', '.join(SCORERS)}")

@@ -1,0 +1,57 @@
+"""cpn_eval.contacts: marching-cubes vertices and their opposite contacts on analytic TSDFs."""
+import numpy as np
+import pytest
+import torch
+
+from cpn_data.config import Config
+from cpn_eval.contacts import sample_contacts
+from tests.eval.synthetic import box_sd, cube_on_table, grid_for, tsdf_volume
+
+GRID = grid_for((64, 64, 48))  # 0.192 x 0.192 x 0.144 m at 3 mm, table top at z = 0
+CENTRE = (0.096, 0.096)
+
+
+@pytest.fixture(scope="module")
+def cube_contacts():
+    return sample_contacts(cube_on_table(0.04, GRID, CENTRE), Config())
+
+
+def test_pairs_cross_the_cube(cube_contacts):
+    c = cube_contacts
+    assert len(c) > 50
+    p1, p2, n1, n2 = (t.numpy() for t in (c.p1, c.p2, c.n1, c.n2))
+    width = np.linalg.norm(p2 - p1, axis=1)
+    assert width.min() >= 0.01 - 1e-6 and width.max() <= 0.08 + 1e-6
+    # every pair joins two faces of the cube (no ray ends in the table or in the air)
+    centre = np.array([CENTRE[0], CENTRE[1], 0.02])
+    for p in (p1, p2):
+        sd = box_sd(p, centre, (0.04, 0.04, 0.04))
+        assert np.abs(sd).max() < 0.003
+    # side-face centres: horizontal pairs 0.04 m wide, normals antipodal
+    flat = (np.abs(n1[:, 2]) < 0.05) & (np.abs(p1[:, 2] - 0.02) < 0.01)
+    side = flat & (np.abs(n1[:, :2]).max(axis=1) > 0.99)
+    assert side.sum() >= 8
+    np.testing.assert_allclose(width[side], 0.04, atol=0.002)
+    np.testing.assert_allclose((n1 * n2).sum(axis=1)[side], -1.0, atol=0.02)
+
+
+def test_world_and_voxel_coordinates_agree(cube_contacts):
+    c = cube_contacts
+    np.testing.assert_allclose(GRID.voxel_to_world(c.u1.numpy()), c.p1.numpy(), atol=1e-6)
+    np.testing.assert_allclose(GRID.world_to_voxel(c.p2.numpy()), c.u2.numpy(), atol=1e-4)
+    np.testing.assert_allclose(torch.linalg.norm(c.n1, dim=1).numpy(), 1.0, atol=1e-5)
+    assert c.pairs().shape == (len(c), 2, 3)
+    assert set(c.timings_ms) == {"smoothing", "marching_cubes", "ray_search"}
+
+
+def test_vertices_below_min_contact_z_are_skipped(cube_contacts):
+    assert cube_contacts.p1[:, 2].min() >= Config().detect.min_contact_z
+    assert len(cube_contacts.vertices) and cube_contacts.faces.max() < len(cube_contacts.vertices)
+
+
+def test_wide_cube_gives_no_pairs():
+    assert len(sample_contacts(cube_on_table(0.12, GRID, CENTRE), Config())) == 0
+
+
+def test_empty_scene_gives_no_pairs():
+    assert len(sample_contacts(tsdf_volume([], GRID), Config())) == 0

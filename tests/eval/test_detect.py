@@ -1,0 +1,109 @@
+"""cpn_eval.detect and ``cpn detect``: scene file in, grasps JSON (+ PNG) out."""
+import dataclasses
+import json
+import re
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli import app
+from cpn_data.config import Config, ModelConfig, TsdfConfig
+from cpn_data.errors import ConfigError, InputError
+from cpn_data.store import SceneData, write_scene
+from cpn_eval.detect import detect_file
+from cpn_eval.detector import PHASES
+from tests.eval.synthetic import cube_on_table, grid_for
+
+GRID = grid_for((64, 64, 48))
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    vol = cube_on_table(0.04, GRID, (0.096, 0.096), yaw=0.3)
+    clean = vol.tsdf
+    path = tmp_path_factory.mktemp("scenes") / "cube.h5"
+    write_scene(path, SceneData(
+        voxel_size=GRID.voxel_size, origin=np.asarray(GRID.origin), truncation=vol.truncation, seed=0,
+        num_objects=1, tsdf={2: np.clip(clean + 0.02, -1, 1), 4: clean}, tsdf_clean=clean, names=["cube"],
+        poses=np.eye(4, dtype=np.float32)[None], scales=np.ones(1, np.float32),
+        pos=np.zeros((0, 2, 3), np.float32), neg=np.zeros((0, 2, 3), np.float32),
+        intrinsics=np.eye(3, dtype=np.float32), extrinsics=np.tile(np.eye(4, dtype=np.float32), (4, 1, 1))))
+    return path
+
+
+def test_detect_file_writes_the_grasps_json(scene, tmp_path):
+    out, png = tmp_path / "g.json", tmp_path / "g.png"
+    summary = detect_file(Config(), scene, out, scorer="antipodal", png=png, device="cpu")
+    data = json.loads(out.read_text())
+    assert summary["volume"] == data["volume"] == "tsdf/4" and summary["grasps"] == len(data["grasps"]) > 0
+    g = data["grasps"][0]
+    assert set(g) == {"position", "quaternion", "width", "score"}
+    assert abs(g["width"] - 0.04) < 0.005 and abs(np.linalg.norm(g["quaternion"]) - 1) < 1e-6
+    assert all(data["timing_ms"][p] > 0 for p in PHASES) and data["timing_ms"]["total"] > 0
+    assert data["config"]["detect"]["approaches"] == 32
+    assert png.stat().st_size > 10_000
+    assert not list(tmp_path.glob("*.tmp*"))
+
+
+def test_volume_choice_and_errors(scene, tmp_path):
+    out = tmp_path / "g.json"
+    assert detect_file(Config(), scene, out, volume="tsdf/2", scorer="random")["volume"] == "tsdf/2"
+    assert detect_file(Config(), scene, out, volume="tsdf_clean", scorer="random")["volume"] == "tsdf_clean"
+    with pytest.raises(InputError, match=r"no volume 'tsdf/7' \(has tsdf/2, tsdf/4, tsdf_clean\)"):
+        detect_file(Config(), scene, out, volume="tsdf/7", scorer="antipodal")
+    with pytest.raises(ConfigError, match="unknown scorer 'best'"):
+        detect_file(Config(), scene, out, scorer="best")
+    with pytest.raises(InputError, match="scene file not found"):
+        detect_file(Config(), tmp_path / "none.h5", out, scorer="antipodal")
+
+
+def _checkpoint(path, voxel_size=0.003):
+    from cpn_train.checkpoint import save_checkpoint
+    from cpn_train.model import CPN
+
+    torch.manual_seed(0)
+    model = CPN(ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16,), groups=2))
+    save_checkpoint(path, model, dataclasses.replace(TsdfConfig(), voxel_size=voxel_size), epoch=0, metrics={})
+    return path
+
+
+def test_cpn_scorer_from_a_checkpoint(scene, tmp_path):
+    pytest.importorskip("cpn_train.checkpoint")
+    ckpt = _checkpoint(tmp_path / "cpn.pt")
+    out = tmp_path / "g.json"
+    summary = detect_file(Config(), scene, out, scorer="cpn", checkpoint=ckpt, device="cpu")
+    data = json.loads(out.read_text())
+    assert summary["pairs"] > 50 and data["checkpoint"] == str(ckpt)
+    assert all(data["timing_ms"][p] > 0 for p in PHASES)
+    assert all(0 <= g["score"] <= 1 for g in data["grasps"])
+    with pytest.raises(InputError, match="voxel_size"):
+        detect_file(Config(), scene, out, scorer="cpn", checkpoint=_checkpoint(tmp_path / "b.pt", 0.004))
+
+
+def test_command(scene, tmp_path):
+    out = tmp_path / "g.json"
+    res = runner.invoke(app, ["detect", str(scene), "--out", str(out), "--scorer", "antipodal", "--volume", "tsdf/2",
+                              "--device", "cpu"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout[res.stdout.index("{"):])["grasps"] == len(json.loads(out.read_text())["grasps"])
+    for args, message in ([["--volume", "tsdf/9"], "no volume 'tsdf/9'"],
+                          [["--scorer", "cpn", "--checkpoint", str(tmp_path / "x.pt")], "checkpoint not found"],
+                          [["--scorer", "nope"], "unknown scorer"]):
+        res = runner.invoke(app, ["detect", str(scene), "--out", str(out)] + args)
+        assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, res.output
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("top_fraction", 2.0, "detect.top_fraction must be in (0, 1]"),
+    ("approaches", 0, "detect.approaches must be positive"),
+    ("ray_min", 0.09, "ray_min < ray_max"),
+    ("max_occupied", -1, "detect.max_occupied must be >= 0"),
+])
+def test_bad_detect_settings_name_the_key(key, value, message):
+    from cpn_data.config import config_from_dict
+
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        config_from_dict({"detect": {key: value}})

@@ -1,0 +1,152 @@
+"""cpn_eval.detector: the whole pipeline on analytic TSDFs."""
+import dataclasses
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cpn_data.config import Config
+from cpn_data.geometry import quat_to_matrix
+from cpn_data.gripper import MAX_WIDTH, hand_boxes
+from cpn_eval.collision import HandPoints
+from cpn_eval.detector import PHASES, Grasp, GraspDetector
+from cpn_eval.nms import rotation_distance
+from cpn_eval.scorers import AntipodalScorer, RandomScorer, make_scorer
+from tests.eval.synthetic import cube_on_table, grid_for, random_scene
+
+GRID = grid_for((64, 64, 48))
+CFG = Config()
+
+
+def _hand_min_z(g: Grasp, margin: float) -> float:
+    """Lowest world z of the hand's collision boxes (all corners) at the grasp's opening."""
+    boxes = hand_boxes(min(g.width + margin, MAX_WIDTH))
+    corners = np.array([[b[i, 0], b[j, 1], b[k, 2]] for b in boxes for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    return float((corners @ g.pose[:3, :3].T + g.position)[:, 2].min())
+
+
+@pytest.mark.parametrize("yaw, view", [(0.0, "all"), (0.5, "top")])
+def test_small_cube_grasped_across_a_side_from_above(yaw, view):
+    vol = cube_on_table(0.04, GRID, (0.096, 0.096), yaw=yaw, view=view)
+    grasps, timings, contacts, _ = GraspDetector(AntipodalScorer(), CFG).detect(vol)
+    assert grasps, "no grasp on a 4 cm cube"
+    best = grasps[0]
+    assert abs(best.width - 0.04) < 0.005
+    assert _hand_min_z(best, CFG.detect.width_margin) > 0.0  # clear of the table
+    assert math.degrees(math.acos(min(1.0, -best.approach[2]))) < 45.0  # within 45 deg of straight down
+    # the closing axis is horizontal and normal to a side face
+    y = quat_to_matrix(best.quaternion)[:, 1]
+    side = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    assert abs(y[2]) < 0.1
+    assert max(abs(y @ side), abs(np.cross(y, side)[2])) > math.cos(math.radians(10))
+    np.testing.assert_allclose(best.position[:2], [0.096, 0.096], atol=0.02)
+    assert 0.008 < best.position[2] < 0.04
+    for g in grasps:
+        assert _hand_min_z(g, CFG.detect.width_margin) > 0.0 and g.free_points > 0
+
+
+@pytest.mark.parametrize("scorer", ["antipodal", "random"])
+def test_wide_cube_gives_no_grasp(scorer):
+    vol = cube_on_table(0.12, GRID, (0.096, 0.096))
+    grasps, timings, contacts, _ = GraspDetector(make_scorer(scorer), CFG).detect(vol)
+    assert grasps == [] and len(contacts) == 0
+    assert all(timings[p] > 0 for p in PHASES)
+
+
+@pytest.fixture(scope="module")
+def clutter_shapes():
+    return random_scene(6, np.random.default_rng(3), GRID, view="top")
+
+
+@pytest.fixture(scope="module")
+def clutter(clutter_shapes):
+    return clutter_shapes[0]
+
+
+def test_best_grasps_hold_against_the_true_geometry(clutter_shapes):
+    vol, shapes = clutter_shapes
+    true_sd = lambda p: np.minimum.reduce([p[..., 2]] + [s(p) for s in shapes])  # noqa: E731
+    broad = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, top_fraction=1.0, min_poses=300))
+    grasps = GraspDetector(AntipodalScorer(), CFG).detect(vol).grasps[:1] + \
+        GraspDetector(AntipodalScorer(), broad).detect(vol).grasps
+    assert len(grasps) >= 6
+    hand = HandPoints(CFG.detect.collision_spacing)
+    for g in grasps:
+        y = g.pose[:3, 1]
+        p1, p2 = g.position - 0.5 * g.width * y, g.position + 0.5 * g.width * y
+        assert np.abs(true_sd(np.stack([p1, p2]))).max() < 0.003  # both contacts on a real surface
+        pts = hand.at_opening(min(g.width + CFG.detect.width_margin, MAX_WIDTH)) @ g.pose[:3, :3].T + g.position
+        assert true_sd(pts).min() > -0.003  # the hand stays out of every object and the table (to a voxel)
+
+
+def test_returned_grasps_are_not_duplicates(clutter):
+    cfg = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, top_fraction=1.0, min_poses=300))
+    grasps = GraspDetector(RandomScorer(0), cfg).detect(clutter).grasps
+    assert len(grasps) > 3
+    pos = np.array([g.position for g in grasps])
+    rot = np.array([g.pose[:3, :3] for g in grasps])
+    close = (np.linalg.norm(pos[:, None] - pos[None], axis=-1) < cfg.detect.nms_radius) & \
+        (rotation_distance(rot, rot) < math.radians(cfg.detect.nms_angle))
+    np.fill_diagonal(close, False)
+    assert not close.any()
+    scores = [g.score for g in grasps]
+    assert scores == sorted(scores, reverse=True)
+
+
+class _ConstantScorer:
+    """A stand-in model: the pipeline must accept any object with ``name`` and ``score``."""
+
+    name = "constant"
+
+    def score(self, tsdf, contacts):
+        return torch.full((len(contacts),), 0.5)
+
+
+@pytest.mark.parametrize("scorer", [AntipodalScorer(), RandomScorer(1), _ConstantScorer()])
+def test_every_scorer_runs_the_same_pipeline(clutter, scorer):
+    grasps, timings, contacts, _ = GraspDetector(scorer, CFG).detect(clutter)
+    assert len(contacts) > 100 and grasps
+    assert set(timings) == set(PHASES) | {"total"}
+    assert all(timings[p] > 0 for p in PHASES)
+    assert timings["total"] >= sum(timings[p] for p in PHASES) * 0.99
+    for g in grasps:
+        assert 0.0 <= g.score <= 1.0 and 0.01 <= g.width <= 0.08
+        assert g.approach[2] <= CFG.detect.max_approach_z + 1e-6
+        np.testing.assert_allclose(np.linalg.det(g.pose[:3, :3]), 1.0, atol=1e-6)
+
+
+def test_random_scorer_is_repeatable(clutter):
+    a = GraspDetector(RandomScorer(7), CFG).detect(clutter).grasps
+    b = GraspDetector(RandomScorer(7), CFG).detect(clutter).grasps
+    assert [g.to_dict() for g in a] == [g.to_dict() for g in b]
+
+
+def test_grasp_dict_round_trip():
+    g = Grasp(np.array([0.1, 0.2, 0.03]), np.array([0.0, 1.0, 0.0, 0.0]), 0.04, 0.9)
+    d = g.to_dict()
+    assert set(d) == {"position", "quaternion", "width", "score"}
+    h = Grasp.from_dict(d)
+    np.testing.assert_allclose(h.pose, g.pose)
+    np.testing.assert_allclose(g.approach, [0.0, 0.0, -1.0], atol=1e-12)  # pi about y: z points down
+
+
+def test_detection_never_loads_the_simulator():
+    code = ("import sys, numpy as np; from tests.eval.synthetic import cube_on_table, grid_for;"
+            "from cpn_data.config import Config; from cpn_eval.detector import GraspDetector;"
+            "from cpn_eval.scorers import AntipodalScorer;"
+            "vol = cube_on_table(0.04, grid_for((48, 48, 32)), (0.072, 0.072));"
+            "GraspDetector(AntipodalScorer(), Config()).detect(vol);"
+            "assert 'pybullet' not in sys.modules, 'pybullet imported'")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[2])
+
+
+def test_torch_input_gives_the_same_grasps():
+    vol = cube_on_table(0.04, GRID, (0.096, 0.096))
+    as_torch = type(vol)(torch.from_numpy(vol.tsdf), vol.grid, vol.truncation)
+    a = GraspDetector(AntipodalScorer(), CFG).detect(vol).grasps
+    b = GraspDetector(AntipodalScorer(), CFG).detect(as_torch).grasps
+    assert [g.to_dict() for g in a] == [g.to_dict() for g in b]

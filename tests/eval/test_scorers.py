@@ -1,0 +1,63 @@
+"""cpn_eval.scorers: the three scorers on hand-made contacts."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cpn_data.config import ModelConfig, TsdfConfig
+from cpn_data.errors import ConfigError, InputError
+from cpn_eval.contacts import Contacts
+from cpn_eval.scorers import AntipodalScorer, CpnScorer, RandomScorer, make_scorer
+
+
+def _contacts(n1, n2, p1=None, p2=None) -> Contacts:
+    n = len(n1)
+    p1 = torch.zeros(n, 3) if p1 is None else torch.as_tensor(p1, dtype=torch.float32)
+    p2 = torch.tensor([[0.04, 0.0, 0.0]]).expand(n, 3) if p2 is None else torch.as_tensor(p2, dtype=torch.float32)
+    z = torch.zeros((4, 4, 4))
+    return Contacts(p1=p1, p2=p2, u1=p1 / 0.01, u2=p2 / 0.01, n1=torch.as_tensor(n1, dtype=torch.float32),
+                    n2=torch.as_tensor(n2, dtype=torch.float32), vertices=np.zeros((0, 3)), faces=np.zeros((0, 3)),
+                    tsdf=z, smoothed=z)
+
+
+def test_antipodal_known_answers():
+    t = math.radians(60)
+    c = _contacts(n1=[[-1, 0, 0], [-1, 0, 0], [-1, 0, 0], [0, 0, 1]],
+                  n2=[[1, 0, 0], [math.cos(t), math.sin(t), 0], [-1, 0, 0], [1, 0, 0]])
+    s = AntipodalScorer().score(c.tsdf, c).numpy()
+    np.testing.assert_allclose(s, [1.0, 1.0 / 3.0, 0.0, 0.0], atol=1e-6)  # 1 - 60/90
+
+
+def test_random_scores_are_seeded_and_in_range():
+    c = _contacts(n1=np.tile([-1.0, 0, 0], (500, 1)), n2=np.tile([1.0, 0, 0], (500, 1)))
+    a, b = RandomScorer(3).score(c.tsdf, c), RandomScorer(3).score(c.tsdf, c)
+    assert torch.equal(a, b) and 0 <= a.min() and a.max() <= 1 and a.std() > 0.2
+
+
+def test_make_scorer_errors(tmp_path):
+    with pytest.raises(ConfigError, match="needs a checkpoint"):
+        make_scorer("cpn")
+    with pytest.raises(ConfigError, match="unknown scorer 'x'"):
+        make_scorer("x")
+    with pytest.raises(InputError, match="checkpoint not found"):
+        make_scorer("cpn", tmp_path / "none.pt")
+
+
+def test_cpn_scorer_is_the_sigmoid_of_the_network(tmp_path):
+    from cpn_train.checkpoint import save_checkpoint
+    from cpn_train.model import CPN
+
+    torch.manual_seed(0)
+    model = CPN(ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16,), groups=2)).eval()
+    save_checkpoint(tmp_path / "c.pt", model, TsdfConfig(), epoch=1, metrics={})
+    tsdf = torch.rand(16, 12, 10) * 2 - 1
+    u1 = torch.rand(30, 3) * torch.tensor([15.0, 11, 9])
+    u2 = torch.rand(30, 3) * torch.tensor([15.0, 11, 9])
+    c = _contacts(n1=torch.zeros(30, 3), n2=torch.zeros(30, 3))
+    c.u1, c.u2 = u1, u2
+    got = CpnScorer(tmp_path / "c.pt").score(tsdf, c)
+    with torch.no_grad():
+        want = torch.sigmoid(model(tsdf[None, None], torch.stack([u1, u2], 1)[None]))[0]
+    np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-5)
+    assert CpnScorer(tmp_path / "c.pt").score(tsdf, _contacts(np.zeros((0, 3)), np.zeros((0, 3)))).shape == (0,)

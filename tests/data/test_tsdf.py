@@ -176,3 +176,21 @@ def test_cuda_matches_cpu():
     vol_gpu.integrate(depth, K, T)
     np.testing.assert_allclose(vol_gpu.values(), vol_cpu.values(), atol=1e-5)
     np.testing.assert_array_equal(vol_gpu.weights(), vol_cpu.weights())
+
+
+def test_gaussian_smooth_known_answer():
+    rng = np.random.default_rng(0)
+    v = rng.random((9, 10, 11)).astype(np.float32)
+    x = np.arange(3) - 1.0
+    w = np.exp(-x ** 2 / (2 * 0.7))
+    w /= w.sum()
+    kernel = np.einsum("i,j,k->ijk", w, w, w)
+    padded = np.pad(v, 1, mode="edge")
+    ref = np.zeros_like(v)
+    for di in range(3):
+        for dj in range(3):
+            for dk in range(3):
+                ref += kernel[di, dj, dk] * padded[di:di + 9, dj:dj + 10, dk:dk + 11]
+    np.testing.assert_allclose(gaussian_smooth(v, 3, 0.7), ref, atol=1e-6)
+    np.testing.assert_allclose(gaussian_smooth(torch.from_numpy(v), 3, 0.7).numpy(), ref, atol=1e-6)
+    np.testing.assert_allclose(gaussian_smooth(np.full((5, 5, 5), 0.3, np.float32)), 0.3, atol=1e-6)

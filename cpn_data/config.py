@@ -115,8 +115,11 @@ class SceneConfig:
     explode_speed: float = 6.0  # a body faster than this (m/s) means the simulation blew up: retry
     max_attempts: int = 3  # tries (new seed each) of a scene whose simulation blows up
     # collision shapes of dynamic bodies (cached next to the labels)
+    decomposition: str = "vhacd"  # vhacd (pybullet's) | coacd (needs the coacd package)
     convex_ratio: float = 0.97  # volume / hull volume at or above which an object is its own hull
-    vhacd_resolution: int = 100000  # V-HACD voxels for concave objects
+    vhacd_resolution: int = 200000  # V-HACD voxels for concave objects
+    vhacd_concavity: float = 0.001  # V-HACD maximum concavity (smaller: more, tighter parts)
+    coacd_threshold: float = 0.05  # CoACD concavity threshold
 
     def __post_init__(self):
         if self.mode not in ("pile", "packed", "stacked"):
@@ -124,7 +127,7 @@ class SceneConfig:
         _positive(self, "scene", "views", "width", "height", "fov_y", "near", "far", "surface_threshold",
                   "tray_size", "tray_depth", "time_step", "density", "settle_time", "rest_speed",
                   "rest_angular_speed", "explode_speed", "max_attempts", "packed_tries", "stacked_region",
-                  "convex_ratio", "vhacd_resolution", "hand_spacing")
+                  "convex_ratio", "vhacd_resolution", "vhacd_concavity", "coacd_threshold", "hand_spacing")
         _nonnegative(self, "scene", "mismatch_angle", "mismatch_ratio", "min_pairs", "min_mass", "drop_gap",
                      "drop_interval")
         if not self.num_objects or min(self.num_objects) < 1:
@@ -132,6 +135,8 @@ class SceneConfig:
                               f"got {list(self.num_objects)}")
         if not self.save_views or min(self.save_views) < 1 or list(self.save_views) != sorted(set(self.save_views)):
             raise ConfigError(f"scene.save_views must be increasing positive view counts, got {list(self.save_views)}")
+        if self.decomposition not in ("vhacd", "coacd"):
+            raise ConfigError(f"scene.decomposition must be vhacd or coacd, got '{self.decomposition}'")
         if not 0 < self.tray_wall_angle <= 90:
             raise ConfigError(f"scene.tray_wall_angle must be in (0, 90] degrees, got {self.tray_wall_angle!r}")
         if self.far <= self.near:

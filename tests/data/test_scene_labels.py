@@ -1,0 +1,191 @@
+"""Labels in a scene: pose transform, surface filter, hand check against the scene, negatives."""
+import numpy as np
+import pytest
+import trimesh
+
+from cpn_data import gripper
+from cpn_data.config import load_config, override
+from cpn_data.geometry import approach_basis, grasp_frames, invert_transform, make_transform, normalize, \
+    random_rotation, transform_points
+from cpn_data.grid import Grid
+from cpn_data.scene_labels import HandSweep, SceneObject, label_scene, mismatched_pairs, surface_mask, \
+    table_collisions, world_pairs
+from cpn_data.scenes import fuse, render_views, scene_tray
+from cpn_data.simulation import World
+from cpn_data.store import ObjectLabels
+
+K = 64
+
+
+def box_labels(name: str, size, pairs=(), labels=None, free=None) -> ObjectLabels:
+    """Labels of a box (object frame at its centre) with hand-made pairs [(p1, p2, n1, n2), ...]."""
+    mesh = trimesh.creation.box(size)
+    v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=0.004)
+    mesh = trimesh.Trimesh(v, f)
+    m = len(pairs)
+    arr = (lambda i: np.array([p[i] for p in pairs], dtype=np.float32).reshape(-1, 3))
+    labels = np.ones(m, dtype=np.uint8) if labels is None else np.asarray(labels, dtype=np.uint8)
+    free = np.repeat(labels.astype(bool)[:, None], K, axis=1) if free is None else free
+    return ObjectLabels(object=name, source=f"test/{name}", scale=1.0, friction=0.3, max_width=gripper.MAX_WIDTH,
+                        approach_angles=K, vertices=mesh.vertices, faces=mesh.faces, normals=mesh.vertex_normals,
+                        p1=arr(0), p2=arr(1), n1=arr(2), n2=arr(3), label=labels,
+                        quality=np.ones(m, dtype=np.float32), free_angles=free.sum(1).astype(np.uint8),
+                        free_mask=np.packbits(free, axis=1).reshape(m, K // 8))
+
+
+def _pair_frames(rng, n):
+    c = rng.uniform(0.1, 0.3, size=(n, 3))
+    g = normalize(rng.normal(size=(n, 3)))
+    e1, e2 = approach_basis(g)
+    return c, g, e1, e2
+
+
+def _brute_force(c, g, e1, e2, openings, points, margin):
+    t = 2 * np.pi * np.arange(K) / K
+    hit = np.zeros((len(c), K), dtype=bool)
+    for m in range(len(c)):
+        boxes = gripper.hand_boxes(openings[m])
+        boxes[:, 0] -= margin
+        boxes[:, 1] += margin
+        z = np.cos(t)[:, None] * e1[m] + np.sin(t)[:, None] * e2[m]
+        frames = grasp_frames(np.repeat(c[m:m + 1] - 0.01 * g[m], K, 0), np.repeat(c[m:m + 1] + 0.01 * g[m], K, 0), z)
+        for k in range(K):
+            hit[m, k] = gripper.points_in_boxes(transform_points(invert_transform(frames[k]), points), boxes).any()
+    return hit
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.003])
+def test_hand_sweep_is_conservative_and_close_to_the_exact_box_test(margin):
+    rng = np.random.default_rng(0)
+    c, g, e1, e2 = _pair_frames(rng, 25)
+    openings = rng.uniform(0.02, gripper.MAX_WIDTH, size=25)
+    points = rng.uniform(0.0, 0.4, size=(60, 3))
+    sweep = HandSweep(K, margin).collisions(c, g, e1, e2, openings, points)
+    exact = _brute_force(c, g, e1, e2, openings, points, margin)
+    assert 0.2 < exact.mean() < 0.9
+    assert not (exact & ~sweep).any()  # never misses a collision
+    assert (sweep & ~exact).sum() <= 0.02 * exact.sum()  # and adds few (bins are 1 mm)
+
+
+def test_hand_sweep_known_point_and_owner_exclusion():
+    c, g = np.array([[0.2, 0.2, 0.1]]), np.array([[1.0, 0.0, 0.0]])
+    e1, e2 = approach_basis(g)  # e1 = -z: angle 0 approaches straight down
+    np.testing.assert_allclose(e1[0], [0, 0, -1], atol=1e-12)
+    palm = c + np.array([0.0, 0.0, 0.08])  # 8 cm above the TCP: inside the palm when approaching downwards
+    hit = HandSweep(K, 0.0).collisions(c, g, e1, e2, np.array([0.05]), palm)[0]
+    assert hit[0] and not hit[K // 2]  # from below, the point is 8 cm in front of the fingertips
+    assert hit.sum() < K // 4
+    none = HandSweep(K, 0.0).collisions(c, g, e1, e2, np.array([0.05]), palm, pair_owner=[3], point_owner=[3])
+    assert not none.any()
+
+
+def test_table_collisions_known_heights():
+    g = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    e1, e2 = approach_basis(g)
+    tip = gripper.hand_boxes(0.05)[1, 1, 2]  # fingertips reach this far past the TCP (8.8 mm)
+    c = np.array([[0.2, 0.2, tip + 0.002], [0.2, 0.2, tip - 0.002]])
+    hit = table_collisions(c, g, e1, e2, np.array([0.05, 0.05]), K)
+    assert not hit[0, 0] and hit[1, 0]  # straight down: fingertips just above / below the table top
+    assert hit[:, K // 2].all()  # straight up: the palm is under the table
+
+
+def test_world_pairs_follow_the_pose_and_keep_the_approach_bits():
+    lab = box_labels("b", [0.04, 0.04, 0.04], [((-0.02, 0, 0), (0.02, 0, 0), (-1, 0, 0), (1, 0, 0)),
+                                               ((0, -0.02, 0.01), (0, 0.02, 0.01), (0, -1, 0), (0, 1, 0))])
+    R = random_rotation(np.random.default_rng(2))
+    T = make_transform(R, [0.1, 0.2, 0.05])
+    wp = world_pairs(SceneObject(lab, T))
+    np.testing.assert_allclose(wp["p1"], lab.p1 @ R.T + T[:3, 3], atol=1e-6)
+    np.testing.assert_allclose(wp["n2"], lab.n2 @ R.T, atol=1e-6)
+    e1, e2 = approach_basis(normalize(lab.p2 - lab.p1))
+    np.testing.assert_allclose(wp["e1"], e1 @ R.T, atol=1e-6)  # bit k = object-frame angle k, rotated
+    np.testing.assert_allclose(np.cross(wp["e1"], wp["e2"]), normalize(wp["p2"] - wp["p1"]), atol=1e-6)
+    same = world_pairs(SceneObject(lab, np.eye(4)))
+    np.testing.assert_allclose(same["p1"], lab.p1, atol=1e-7)
+
+
+def test_surface_mask_of_a_plane():
+    grid = Grid((0.0, 0.0, 0.0), (20, 20, 20), 0.01)
+    z = grid.centres()[..., 2]
+    tsdf = np.clip((z - 0.1) / 0.02, -1, 1).astype(np.float32)
+    pts = np.array([[0.1, 0.1, 0.1], [0.1, 0.1, 0.105], [0.1, 0.1, 0.125], [0.5, 0.1, 0.1]])
+    assert surface_mask(tsdf, grid, pts, 0.5).tolist() == [True, True, False, False]
+
+
+def test_mismatched_pairs_turn_the_grasp_vector_and_are_not_antipodal():
+    rng = np.random.default_rng(4)
+    pool = rng.uniform(0.0, 0.1, size=(400, 3))
+    normals = normalize(rng.normal(size=(400, 3)))
+    p1 = pool[:50]
+    g = normalize(pool[50:100] - p1)
+    m1, m2 = mismatched_pairs(rng, p1, g, normals[:50], pool, normals, 80, 0.08, 0.003, 17.0, 0.3)
+    assert len(m1) == 80
+    d = m2 - m1
+    w = np.linalg.norm(d, axis=1)
+    assert (w <= 0.08 + 1e-9).all() and (w >= 0.003).all()
+    rows = [int(np.flatnonzero((p1 == a).all(1))[0]) for a in m1]
+    turn = np.degrees(np.arccos(np.clip(np.sum(normalize(d) * g[rows], 1), -1, 1)))
+    assert (turn > 17.0).all()
+
+
+@pytest.fixture(scope="module")
+def two_box_scene():
+    """Box A (5 cm cube) in the tray centre; a low box B 2 cm beside its +x face; clean TSDF of 8 views."""
+    cfg = override(load_config(), **{"scene.views": 8, "scene.polar": [25.0, 45.0]})
+    tray = scene_tray(cfg)
+    cx, cy = tray.centre
+    h = 0.025
+    pairs = [((-h, 0, 0), (h, 0, 0), (-1, 0, 0), (1, 0, 0)),  # x: the finger on +x must enter B
+             ((0, -h, 0), (0, h, 0), (0, -1, 0), (0, 1, 0)),  # y: free from above
+             ((0, 0, -h), (0, 0, h), (0, 0, -1), (0, 0, 1)),  # z: bottom contact hidden by the table
+             ((0, -h, 0.01), (0, h, 0.01), (0, -1, 0), (0, 1, 0))]  # labelled 0 on the object
+    a = box_labels("a", [0.05, 0.05, 0.05], pairs, labels=[1, 1, 1, 0])
+    b = box_labels("b", [0.02, 0.2, 0.02])
+    objects = [SceneObject(a, make_transform(np.eye(3), [cx, cy, h])),
+               SceneObject(b, make_transform(np.eye(3), [cx + h + 0.02 + 0.01, cy, 0.01]))]
+    with World() as world:
+        world.add_tray(tray)
+        world.add_table()
+        for o in objects:
+            world.add_object(o.labels.object, o.labels.vertices, o.labels.faces, None, o.T_world_obj, 0.0, np.zeros(3))
+        K_cam, extrinsics, _, depth = render_views(cfg, world, np.random.default_rng(0))
+    _, tsdf_clean = fuse(cfg, K_cam, extrinsics, depth, depth)
+    grid = Grid.from_config(cfg.tsdf)
+    out = label_scene(objects, tsdf_clean, grid, tray, cfg.scene, cfg.labels.width_margin, np.random.default_rng(1))
+    return cfg, objects, out
+
+
+def _rows(pairs, p1, p2):
+    return [i for i, q in enumerate(pairs) if np.allclose(q[0], p1, atol=1e-6) and np.allclose(q[1], p2, atol=1e-6)]
+
+
+def test_label_scene_positive_negative_and_hidden(two_box_scene):
+    cfg, objects, out = two_box_scene
+    wp = world_pairs(objects[0])
+    pos, neg = out["pos"], out["neg"]
+    assert len(_rows(pos, wp["p1"][1], wp["p2"][1])) == 1  # y pair: free from above
+    assert len(_rows(neg, wp["p1"][0], wp["p2"][0])) == 1  # x pair: every approach hits box B
+    assert len(_rows(neg, wp["p1"][3], wp["p2"][3])) == 1  # labelled 0 on its object
+    for i in (2,):  # z pair: hidden bottom contact, in neither set
+        assert not _rows(pos, wp["p1"][i], wp["p2"][i]) and not _rows(neg, wp["p1"][i], wp["p2"][i])
+    assert out["stats"]["visible"] == 3
+    assert len(pos) == 1 and out["stats"]["neg_mismatch"] == 1 and len(neg) == 3
+    mis = neg[-1]  # the mismatched pair starts at the positive's p1 and turns by > 17 deg
+    np.testing.assert_allclose(mis[0], pos[0, 0])
+    assert np.degrees(np.arccos(normalize(mis[1] - mis[0]) @ normalize(pos[0, 1] - pos[0, 0]))) > 17.0
+
+
+def test_label_scene_free_approaches_are_above_and_clear_of_the_other_box(two_box_scene):
+    cfg, objects, out = two_box_scene
+    free = out["pos_free"][0]
+    wp = world_pairs(objects[0])
+    t = 2 * np.pi * np.arange(K) / K
+    z = np.cos(t)[:, None] * wp["e1"][1] + np.sin(t)[:, None] * wp["e2"][1]
+    assert free[0] and (z[free, 2] <= 1e-9).all()  # straight down is free; none from below
+    assert free.sum() < K // 2  # tilting towards box B collides
+    frames = grasp_frames(np.repeat(wp["p1"][1:2], K, 0), np.repeat(wp["p2"][1:2], K, 0), z)
+    boxes = gripper.hand_boxes(min(0.05 + cfg.labels.width_margin, gripper.MAX_WIDTH))
+    b_points = objects[1].world_vertices()
+    for k in np.flatnonzero(free):  # exact check against B's mesh and the table
+        local = transform_points(invert_transform(frames[k]), b_points)
+        assert not gripper.points_in_boxes(local, boxes).any()

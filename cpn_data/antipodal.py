@@ -121,6 +121,23 @@ def free_approaches(vertices: np.ndarray, p1: np.ndarray, p2: np.ndarray, num_an
     return free
 
 
+def collision_points(mesh: trimesh.Trimesh, max_edge: float) -> np.ndarray:
+    """(N, 3) points that stand for the object in the hand's collision test.
+
+    The vertices, plus points splitting every edge longer than ``max_edge``
+    (refinement leaves a few edges up to ~2.5x longer), so that no two
+    neighbouring points are more than ``max_edge`` apart along an edge.
+    """
+    v = np.asarray(mesh.vertices)
+    edges = mesh.edges_unique
+    lengths = mesh.edges_unique_length
+    pts = [v]
+    for e, length in zip(edges[lengths > max_edge], lengths[lengths > max_edge]):
+        t = np.linspace(0.0, 1.0, int(np.ceil(length / max_edge)) + 1)[1:-1, None]
+        pts.append(v[e[0]] * (1 - t) + v[e[1]] * t)
+    return np.concatenate(pts)
+
+
 def label_pairs(mesh: trimesh.Trimesh, cfg, rng: np.random.Generator) -> dict:
     """Sample and label contact pairs on a watertight, subdivided mesh (object frame, metres).
 
@@ -134,7 +151,7 @@ def label_pairs(mesh: trimesh.Trimesh, cfg, rng: np.random.Generator) -> dict:
     worst, quality = antipodal_quality(p1, p2, n1, n2)
     antipodal = worst <= np.arctan(cfg.friction)
     widths = np.linalg.norm(p2 - p1, axis=1)
-    free = free_approaches(np.asarray(mesh.vertices), p1, p2, cfg.approach_angles, cfg.width_margin)
+    free = free_approaches(collision_points(mesh, cfg.max_edge), p1, p2, cfg.approach_angles, cfg.width_margin)
     label = antipodal & (widths <= gripper.MAX_WIDTH) & free.any(axis=1)
     return dict(p1=p1, p2=p2, n1=n1, n2=n2, label=label.astype(np.uint8), quality=quality.astype(np.float32),
                 free=free, antipodal=antipodal, widths=widths, sampled=len(idx))

@@ -71,3 +71,19 @@ def test_free_approaches_palm_blocked_by_wall():
 def test_pairs_wider_than_gripper_have_no_free_angle():
     p1, p2 = np.array([[-0.05, 0, 0]]), np.array([[0.05, 0, 0]])
     assert not free_approaches(np.array([[1.0, 1.0, 1.0]]), p1, p2, 16, 0.01).any()
+
+
+def test_collision_points_split_long_edges():
+    from cpn_data.antipodal import collision_points
+
+    mesh = meshes.box((0.05, 0.03, 0.02))  # 12 triangles, edges up to 6 cm
+    pts = collision_points(mesh, 0.004)
+    assert len(pts) > 8 + 12 * 5
+    # every point of every edge is within max_edge / 2 of a collision point
+    from scipy.spatial import cKDTree
+
+    t = np.linspace(0, 1, 200)[:, None]
+    tree = cKDTree(pts)
+    for a, b in mesh.edges_unique:
+        d, _ = tree.query(mesh.vertices[a] * (1 - t) + mesh.vertices[b] * t)
+        assert d.max() <= 0.002 + 1e-9

@@ -20,15 +20,15 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 # The whole chain on the built-in primitives, sized for a 2-core CPU (a few minutes):
-# label the objects, make a handful of scenes, train briefly, detect grasps on one scene.
+# label the objects, make a handful of scenes, train briefly, detect grasps on one scene
+# (with the shipped assets/cpn.pt; the demo's own two-epoch run is in out/demo/run).
 demo: install
 	$(CPN) label-meshes --objects primitives --out $(DEMO) --workers 2
 	$(CPN) make-scenes --objects primitives --labels $(DEMO)/labels --out $(DEMO) --num-scenes 12 --workers 2
 	$(CPN) train --data $(DEMO) --run $(DEMO)/run --epochs 2 --resume
 	scene=$$(ls $(DEMO)/scenes/*.h5 | head -n 1) && \
 	$(CPN) show-scene $$scene --out $(DEMO)/png && \
-	$(CPN) detect $$scene --scorer cpn --checkpoint $(DEMO)/run/checkpoints/best.pt \
-		--out $(DEMO)/grasps.json --png $(DEMO)/grasps.png
+	$(CPN) detect $$scene --scorer cpn --out $(DEMO)/grasps.json --png $(DEMO)/grasps.png
 
 test: install
 	$(PY) -m pytest

@@ -1,0 +1,39 @@
+"""The default checkpoint that ships in assets/: it loads, matches the default profile and has learned."""
+import numpy as np
+import torch
+
+from cpn_data.config import load_config
+from cpn_eval.detect import DEFAULT_CHECKPOINT
+from cpn_train.checkpoint import load_model
+from tests.eval.synthetic import cube_on_table
+
+
+def test_shipped_checkpoint_matches_default_profile():
+    model, meta = load_model(DEFAULT_CHECKPOINT)
+    cfg = load_config()
+    assert meta["model_config"] == cfg.model
+    assert meta["tsdf_config"].shape == cfg.tsdf.shape
+    assert meta["tsdf_config"].voxel_size == cfg.tsdf.voxel_size
+    assert meta["tsdf_config"].truncation == cfg.tsdf.truncation
+    assert meta["metrics"]["val_ap"] > 0.9
+
+
+def test_shipped_checkpoint_scores_a_cube_sensibly():
+    """Trained on fused scenes of the primitives; an analytic 4 cm cube on the table is new to it."""
+    model, _ = load_model(DEFAULT_CHECKPOINT)
+    vol = cube_on_table(0.04, view="top")
+    c = np.array([0.192, 0.192, 0.02])  # the cube's centre
+    pairs = {
+        "across_x": (c + [-0.02, 0, 0], c + [0.02, 0, 0]),
+        "across_y_high": (c + [0, -0.02, 0.01], c + [0, 0.02, 0.01]),
+        "diagonal": (c + [-0.02, -0.01, 0], c + [0.02, 0.012, 0.015]),  # not antipodal
+        "top_to_side": (c + [0, 0, 0.02], c + [0.02, 0, -0.01]),  # normals 90 deg apart
+        "across_x_low": (c + [-0.02, 0, -0.017], c + [0.02, 0, -0.017]),  # fingertips would hit the table
+    }
+    u = np.stack([vol.grid.world_to_voxel(np.array(p)) for p in pairs.values()]).astype(np.float32)
+    tsdf = torch.as_tensor(np.asarray(vol.tsdf), dtype=torch.float32)[None, None]
+    with torch.no_grad():
+        s = dict(zip(pairs, torch.sigmoid(model(tsdf, torch.from_numpy(u)[None]))[0].tolist()))
+    assert s["across_x"] > 0.8 and s["across_y_high"] > 0.8
+    assert s["diagonal"] < 0.5
+    assert s["top_to_side"] < 0.2 and s["across_x_low"] < 0.2

@@ -26,6 +26,7 @@ ObjectsOpt = Annotated[str, typer.Option("--objects", help="Built-in set (primit
 
 
 def _fail(exc: Exception) -> None:
+    """One line on stderr and exit 2: a user's mistake (CpnError) or a file-system one (OSError)."""
     typer.echo(f"error: {exc}", err=True)
     raise typer.Exit(2)
 
@@ -51,7 +52,7 @@ def objects_cmd(
         cfg = _config(config, **{"objects.scale": scale})
         for line in list_objects(cfg, objects):
             typer.echo(line)
-    except CpnError as exc:
+    except (CpnError, OSError) as exc:
         _fail(exc)
 
 
@@ -76,7 +77,7 @@ def label_meshes_cmd(
         cfg = _config(config, **{"objects.scale": scale, "labels.max_pairs": max_pairs, "labels.png": png})
         summary = label_meshes(cfg, objects, out, workers=workers, shard=parse_shard(shard), seed=seed,
                                limit=limit)
-    except CpnError as exc:
+    except (CpnError, OSError) as exc:
         _fail(exc)
     _print_summary(summary)
 
@@ -101,7 +102,7 @@ def train_cmd(
         cfg = _config(config, **{"train.epochs": epochs, "train.seed": seed, "train.batch_size": batch_size,
                                  "train.num_workers": workers})
         summary = train(cfg, data, run, resume=resume, device=device)
-    except CpnError as exc:
+    except (CpnError, OSError) as exc:
         _fail(exc)
     if summary["rank"] == 0:
         _print_summary(summary)
@@ -125,7 +126,7 @@ def detect_cmd(
     try:
         summary = detect_file(_config(config), scene, out, volume=volume, scorer=scorer, checkpoint=checkpoint,
                               png=png, device=device, seed=seed)
-    except CpnError as exc:
+    except (CpnError, OSError) as exc:
         _fail(exc)
     _print_summary(summary)
 
@@ -169,7 +170,7 @@ def make_scenes_cmd(
                                  "scene.views": views, "scene.save_depth": save_depth})
         summary = make_scenes(cfg, objects, labels, out, num_scenes, workers=workers, shard=parse_shard(shard),
                               seed=seed)
-    except CpnError as exc:
+    except (CpnError, OSError) as exc:
         _fail(exc)
     _print_summary(summary)
 
@@ -187,7 +188,7 @@ def show_scene_cmd(
     try:
         for path in show_scene(file, out, labels):
             typer.echo(str(path))
-    except CpnError as exc:
+    except (CpnError, OSError) as exc:
         _fail(exc)
 
 

@@ -119,18 +119,38 @@ def _update_bar(bar, record: dict) -> None:
         tqdm.write(f"  {record['name']}: {record['reason']}")
 
 
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary name, renamed when complete."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def read_summary(path: Path) -> dict:
+    """summary.json as a dict; a damaged file is kept as summary.json.bad and a fresh one started."""
+    path = Path(path)
+    if not path.exists():
+        return {"items": {}}
+    try:
+        summary = json.loads(path.read_text())
+        if isinstance(summary, dict):
+            return summary
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        pass
+    bad = path.with_name(path.name + ".bad")
+    os.replace(path, bad)
+    tqdm.write(f"warning: {path} was damaged; kept as {bad.name}, starting a new summary")
+    return {"items": {}}
+
+
 def merge_summary(path: Path, records: list[dict]) -> dict:
     """Merge records into summary.json (by name, newest wins; 'skipped' keeps the old record)."""
     path = Path(path)
     lock = path.with_name(path.name + ".lock")
     with open(lock, "w") as lf:
         fcntl.flock(lf, fcntl.LOCK_EX)
-        summary = {"items": {}}
-        if path.exists():
-            try:
-                summary = json.loads(path.read_text())
-            except json.JSONDecodeError:
-                summary = {"items": {}}
+        summary = read_summary(path)
         items = summary.setdefault("items", {})
         for r in records:
             if r["status"] == "skipped" and r["name"] in items:
@@ -139,7 +159,5 @@ def merge_summary(path: Path, records: list[dict]) -> dict:
         states = [r["status"] for r in items.values()]
         summary["counts"] = {s: states.count(s) for s in ("ok", "failed", "skipped")}
         summary["failed"] = {n: r["reason"] for n, r in items.items() if r["status"] == "failed"}
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(summary, indent=1, sort_keys=True))
-        os.replace(tmp, path)
+        write_text_atomic(path, json.dumps(summary, indent=1, sort_keys=True))
     return summary

@@ -15,7 +15,7 @@ import numpy as np
 
 from cpn_data import gripper
 from cpn_data.antipodal import label_pairs
-from cpn_data.batch import Item, run_batch, shard_items
+from cpn_data.batch import Item, run_batch, shard_items, write_text_atomic
 from cpn_data.mesh import check_mesh, repair, subdivide
 from cpn_data.objects import ObjectSpec, load_object_mesh, resolve_objects
 from cpn_data.store import ObjectLabels, write_labels
@@ -67,7 +67,7 @@ def label_meshes(cfg, objects: str, out: Path, workers: int = 1, shard: tuple[in
         specs = specs[:limit]
     out_dir = Path(out) / "labels"
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(cfg.to_json())
+    write_text_atomic(out_dir / "config.json", cfg.to_json())
     items = shard_items([Item(k, s.name, s.source) for k, s in enumerate(specs)], shard)
     fn = functools.partial(_label_item, specs={s.name: s for s in specs}, cfg=cfg, out_dir=out_dir, seed=seed)
     start = time.perf_counter()

@@ -35,7 +35,7 @@ import trimesh
 from tqdm import tqdm
 
 from cpn_data import camera, noise
-from cpn_data.batch import Item, run_batch, shard_items
+from cpn_data.batch import Item, read_summary, run_batch, shard_items, write_text_atomic
 from cpn_data.collision import collision_file
 from cpn_data.config import Config
 from cpn_data.errors import CpnError, InputError
@@ -315,11 +315,9 @@ def _note_summary(path: Path, **keys) -> None:
     """Set top-level keys of summary.json (under the batch runner's lock)."""
     with open(path.with_name(path.name + ".lock"), "w") as lf:
         fcntl.flock(lf, fcntl.LOCK_EX)
-        summary = json.loads(path.read_text()) if path.exists() else {"items": {}}
+        summary = read_summary(path)
         summary.update(keys)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(summary, indent=1, sort_keys=True))
-        os.replace(tmp, path)
+        write_text_atomic(path, json.dumps(summary, indent=1, sort_keys=True))
 
 
 def make_scenes(cfg, objects, labels_dir, out, num_scenes: int, workers: int = 1, shard: tuple[int, int] = (0, 1),
@@ -347,7 +345,7 @@ def make_scenes(cfg, objects, labels_dir, out, num_scenes: int, workers: int = 1
                    f"({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''}): left out of the scenes")
     out_dir = Path(out) / "scenes"
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(cfg.to_json())
+    write_text_atomic(out_dir / "config.json", cfg.to_json())
     job = SceneJob(cfg, tuple(have), str(labels_dir), (str(labels_dir), str(Path(out) / "collision")), seed)
     counts = cfg.scene.num_objects
     items = shard_items([Item(k, scene_name(k), f"{cfg.scene.mode}:{counts[k % len(counts)]}")

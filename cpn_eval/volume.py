@@ -73,8 +73,9 @@ class Sampler:
     """Trilinear reads of a (nx, ny, nz) volume at continuous voxel coordinates.
 
     Integer coordinates give the voxel values exactly; outside the grid the
-    volume continues as :data:`UNKNOWN` (-1, occupied), blended in over the
-    last half voxel like any other neighbour.
+    volume continues as :data:`UNKNOWN` (-1, occupied): a read between the last
+    voxel centre (u = n - 1) and one voxel beyond it blends towards -1 like
+    any other neighbour (at u = n - 0.5, the grid's face, it is the midpoint).
     """
 
     def __init__(self, volume: torch.Tensor):

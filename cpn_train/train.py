@@ -27,6 +27,7 @@ from torch.utils.data import DataLoader, Subset
 from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
+from cpn_data.batch import write_text_atomic
 from cpn_data.config import Config, TsdfConfig, config_from_dict
 from cpn_data.errors import ConfigError, CpnError
 from cpn_data.store import read_scene
@@ -76,6 +77,19 @@ def _set_rng_state(state: dict) -> None:
     random.setstate(state["python"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _metric_rows(path: Path) -> list[dict]:
+    """Rows of metrics.jsonl; a line cut short by a killed run is dropped (the epoch is redone)."""
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and "epoch" in row:
+            rows.append(row)
+    return rows
 
 
 def weights_digest(model: torch.nn.Module) -> str:
@@ -166,7 +180,7 @@ def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str 
             _set_rng_state(ts["rng"])
             start, best = int(state["epoch"]), float(ts["best"])
             if metrics_path.exists():
-                rows = [r for r in map(json.loads, metrics_path.read_text().splitlines()) if r["epoch"] <= start]
+                rows = [r for r in _metric_rows(metrics_path) if r["epoch"] <= start]
         net = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None) \
             if dist.is_initialized() else model
 
@@ -177,10 +191,10 @@ def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str 
         pos_weight = torch.tensor(tc.pos_weight, device=dev)
         if main:
             run.mkdir(parents=True, exist_ok=True)
-            (run / "config.json").write_text(json.dumps(cfg.to_dict() | {"model": dataclasses.asdict(model_cfg),
-                                                                          "tsdf": dataclasses.asdict(tsdf_cfg)},
-                                                        indent=1))
-            metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+            write_text_atomic(run / "config.json", json.dumps(
+                cfg.to_dict() | {"model": dataclasses.asdict(model_cfg), "tsdf": dataclasses.asdict(tsdf_cfg)},
+                indent=1))
+            write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
             if not val_files:
                 tqdm.write(f"note: {len(files)} scene(s), none held out: validating on the training scenes")
         metrics = rows[-1] if rows else {}

@@ -32,3 +32,10 @@ def test_objects_lists_sizes():
     res = runner.invoke(app, ["objects", "primitives"])
     assert res.exit_code == 0
     assert "sphere_020" in res.output and "20.0 x" in res.output and "191 objects" in res.output
+
+
+def test_file_system_mistakes_give_one_line(tmp_path):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    res = runner.invoke(app, ["label-meshes", "--objects", "primitives", "--out", str(a_file / "sub"), "--limit", "1"])
+    assert res.exit_code == 2 and "error:" in res.output and "Traceback" not in res.output

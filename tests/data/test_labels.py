@@ -134,3 +134,13 @@ def test_killed_run_leaves_no_partial_h5_and_resumes(tmp_path):
     summary = label_meshes(override(CFG, **{"labels.max_pairs": 300}), "primitives", out, limit=40)
     assert summary["skipped"] >= len(done) - 1 and summary["labelled"] + summary["skipped"] == 40
     assert not list(labels.glob("*.h5.tmp"))
+
+
+def test_damaged_summary_is_kept_aside(tmp_path):
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    (labels / "summary.json").write_text("{not json")
+    summary = label_meshes(CFG, "primitives", tmp_path, limit=1)
+    assert summary["labelled"] == 1
+    assert (labels / "summary.json.bad").read_text() == "{not json"
+    assert json.loads((labels / "summary.json").read_text())["counts"]["ok"] == 1

@@ -91,7 +91,8 @@ def test_command(scene, tmp_path):
     assert json.loads(res.stdout[res.stdout.index("{"):])["grasps"] == len(json.loads(out.read_text())["grasps"])
     for args, message in ([["--volume", "tsdf/9"], "no volume 'tsdf/9'"],
                           [["--scorer", "cpn", "--checkpoint", str(tmp_path / "x.pt")], "checkpoint not found"],
-                          [["--scorer", "nope"], "unknown scorer"]):
+                          [["--scorer", "nope"], "unknown scorer"],
+                          [["--scorer", "antipodal", "--png", str(tmp_path)], "error:"]):
         res = runner.invoke(app, ["detect", str(scene), "--out", str(out)] + args)
         assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, res.output
 
@@ -107,3 +108,8 @@ def test_bad_detect_settings_name_the_key(key, value, message):
 
     with pytest.raises(ConfigError, match=re.escape(message)):
         config_from_dict({"detect": {key: value}})
+
+
+def test_out_path_that_is_a_folder_gives_one_line(scene, tmp_path):
+    res = runner.invoke(app, ["detect", str(scene), "--out", str(tmp_path), "--scorer", "random"])
+    assert res.exit_code == 2 and "error:" in res.output and "Traceback" not in res.output

@@ -42,3 +42,11 @@ def test_plot_curves_writes_a_png(tmp_path):
     plot_curves(rows, tmp_path / "curves.png")
     assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert list(tmp_path.iterdir()) == [tmp_path / "curves.png"]
+
+
+def test_metric_rows_drop_a_line_cut_short(tmp_path):
+    from cpn_train.train import _metric_rows
+
+    p = tmp_path / "metrics.jsonl"
+    p.write_text('{"epoch": 1, "val_ap": 0.5}\n{"epoch": 2, "val_ap": 0.6}\n{"epoch": 3, "va')
+    assert [r["epoch"] for r in _metric_rows(p)] == [1, 2]

@@ -12,10 +12,11 @@ clipped to [0, 1]: 1 when both normals lie on the contact line.
 
 Collision test: the hand, opened to min(width + margin, MAX_WIDTH), is placed
 at each of A approach angles around the grasp vector (cpn_data.geometry
-convention) and an angle is free when no object vertex lies inside any of the
-hand's collision boxes (cpn_data.gripper). Vertices are at most
-``labels.max_edge`` apart, far less than the smallest box side (21 mm), so a
-box that cuts the surface contains vertices.
+convention) and an angle is free when no object point lies inside any of the
+hand's collision boxes (cpn_data.gripper), grown by max_edge / sqrt(3). The
+points are the mesh split until no edge exceeds ``labels.max_edge``, so a box
+that cuts the surface anywhere is caught (:mod:`cpn_data.hand_sweep`, the same
+test the scene labels use).
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ import trimesh
 
 from cpn_data import gripper
 from cpn_data.geometry import approach_basis, normalize
+from cpn_data.hand_sweep import HandSweep, split_points
 from cpn_data.mesh import vertex_areas
 
 # Rays whose exit lies closer than this (m) hit a face next to their own start
@@ -86,56 +88,24 @@ def antipodal_quality(p1, p2, n1, n2) -> tuple[np.ndarray, np.ndarray]:
     return worst, np.clip(1.0 - worst / (np.pi / 2), 0.0, 1.0)
 
 
-def free_approaches(vertices: np.ndarray, p1: np.ndarray, p2: np.ndarray, num_angles: int,
-                    margin: float) -> np.ndarray:
-    """Collision-free approach angles of the hand for each pair, against the points ``vertices``.
+def free_approaches(points: np.ndarray, p1: np.ndarray, p2: np.ndarray, num_angles: int, margin: float,
+                    spacing: float = 0.0) -> np.ndarray:
+    """Collision-free approach angles of the hand for each pair, against ``points``.
 
-    vertices: (V, 3) object points; p1, p2: (M, 3) contacts, all in one frame (m).
-    Returns (M, num_angles) bool; pairs wider than the gripper get no free angle.
+    points: (V, 3) object points; p1, p2: (M, 3) contacts, all in one frame (m);
+    margin: extra opening (m); spacing: the points' spacing, by which the hand
+    boxes grow by spacing / sqrt(3) so that a surface between the points is
+    caught too (:mod:`cpn_data.hand_sweep`). Returns (M, num_angles) bool;
+    pairs wider than the gripper get no free angle.
     """
     g = normalize(p2 - p1)
     e1, e2 = approach_basis(g)
-    t = 2.0 * np.pi * np.arange(num_angles) / num_angles
-    cos_t, sin_t = np.cos(t), np.sin(t)
     widths = np.linalg.norm(p2 - p1, axis=1)
-    free = np.zeros((len(p1), num_angles), dtype=bool)
-    for m in np.flatnonzero(widths <= gripper.MAX_WIDTH):
-        boxes = gripper.hand_boxes(min(widths[m] + margin, gripper.MAX_WIDTH))
-        rel = vertices - 0.5 * (p1[m] + p2[m])
-        a, y, b = rel @ e1[m], rel @ g[m], rel @ e2[m]
-        # TCP coordinates at angle t: z = a cos t + b sin t, x = b cos t - a sin t, y unchanged
-        hit = np.zeros(num_angles, dtype=bool)
-        for lo, hi in boxes:
-            sel = (y >= lo[1]) & (y <= hi[1])
-            r = np.hypot(a[sel], b[sel])
-            r_near = np.hypot(max(0.0, lo[0], -hi[0]), max(0.0, lo[2], -hi[2]))
-            sel_idx = np.flatnonzero(sel)[r >= r_near]
-            if len(sel_idx) == 0:
-                continue
-            aa, bb = a[sel_idx, None], b[sel_idx, None]
-            z = aa * cos_t + bb * sin_t
-            x = bb * cos_t - aa * sin_t
-            inside = (z >= lo[2]) & (z <= hi[2]) & (x >= lo[0]) & (x <= hi[0])
-            hit |= inside.any(axis=0)
-        free[m] = ~hit
+    openings = np.minimum(widths + margin, gripper.MAX_WIDTH)
+    sweep = HandSweep(num_angles, round(spacing / np.sqrt(3.0), 6))
+    free = ~sweep.collisions(0.5 * (p1 + p2), g, e1, e2, openings, points)
+    free[widths > gripper.MAX_WIDTH] = False
     return free
-
-
-def collision_points(mesh: trimesh.Trimesh, max_edge: float) -> np.ndarray:
-    """(N, 3) points that stand for the object in the hand's collision test.
-
-    The vertices, plus points splitting every edge longer than ``max_edge``
-    (refinement leaves a few edges up to ~2.5x longer), so that no two
-    neighbouring points are more than ``max_edge`` apart along an edge.
-    """
-    v = np.asarray(mesh.vertices)
-    edges = mesh.edges_unique
-    lengths = mesh.edges_unique_length
-    pts = [v]
-    for e, length in zip(edges[lengths > max_edge], lengths[lengths > max_edge]):
-        t = np.linspace(0.0, 1.0, int(np.ceil(length / max_edge)) + 1)[1:-1, None]
-        pts.append(v[e[0]] * (1 - t) + v[e[1]] * t)
-    return np.concatenate(pts)
 
 
 def label_pairs(mesh: trimesh.Trimesh, cfg, rng: np.random.Generator) -> dict:
@@ -151,7 +121,8 @@ def label_pairs(mesh: trimesh.Trimesh, cfg, rng: np.random.Generator) -> dict:
     worst, quality = antipodal_quality(p1, p2, n1, n2)
     antipodal = worst <= np.arctan(cfg.friction)
     widths = np.linalg.norm(p2 - p1, axis=1)
-    free = free_approaches(collision_points(mesh, cfg.max_edge), p1, p2, cfg.approach_angles, cfg.width_margin)
+    points = split_points(np.asarray(mesh.vertices), np.asarray(mesh.faces), cfg.max_edge)
+    free = free_approaches(points, p1, p2, cfg.approach_angles, cfg.width_margin, cfg.max_edge)
     label = antipodal & (widths <= gripper.MAX_WIDTH) & free.any(axis=1)
     return dict(p1=p1, p2=p2, n1=n1, n2=n2, label=label.astype(np.uint8), quality=quality.astype(np.float32),
                 free=free, antipodal=antipodal, widths=widths, sampled=len(idx))

@@ -73,17 +73,15 @@ def test_pairs_wider_than_gripper_have_no_free_angle():
     assert not free_approaches(np.array([[1.0, 1.0, 1.0]]), p1, p2, 16, 0.01).any()
 
 
-def test_collision_points_split_long_edges():
-    from cpn_data.antipodal import collision_points
 
-    mesh = meshes.box((0.05, 0.03, 0.02))  # 12 triangles, edges up to 6 cm
-    pts = collision_points(mesh, 0.004)
-    assert len(pts) > 8 + 12 * 5
-    # every point of every edge is within max_edge / 2 of a collision point
+def test_split_points_bound_the_spacing():
     from scipy.spatial import cKDTree
 
-    t = np.linspace(0, 1, 200)[:, None]
-    tree = cKDTree(pts)
-    for a, b in mesh.edges_unique:
-        d, _ = tree.query(mesh.vertices[a] * (1 - t) + mesh.vertices[b] * t)
-        assert d.max() <= 0.002 + 1e-9
+    from cpn_data.hand_sweep import split_points
+
+    mesh = meshes.box((0.05, 0.03, 0.02))  # 12 triangles, edges up to 6 cm
+    pts = split_points(mesh.vertices, mesh.faces, 0.004)
+    # every surface point lies within 0.004 / sqrt(3) of a point (what the grown hand boxes assume)
+    surface = mesh.sample(5000, seed=0)
+    d, _ = cKDTree(pts).query(surface)
+    assert len(pts) > 100 and d.max() <= 0.004 / np.sqrt(3) + 1e-9

@@ -1,0 +1,172 @@
+"""The Panda hand against points, at every approach angle around a grasp vector at once.
+
+Used for the object labels (:mod:`cpn_data.antipodal`, the object's own
+surface) and the scene labels (:mod:`cpn_data.scene_labels`, the other
+objects and the tray). Points stand for a surface: :func:`split_points` splits
+a mesh until no edge is longer than e, and a hand box inflated by e / sqrt(3)
+then catches every face that enters the box (any point of a face lies within
+that distance of one of its vertices).
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import trimesh
+
+from cpn_data import gripper
+
+RHO_BIN = 0.001  # radial bin of the hand lookup tables (m)
+PHI_BINS_PER_ANGLE = 8  # angular bins of the lookup tables per approach-angle step
+CHUNK_ELEMENTS = 4_000_000  # (pairs x points) handled at once by HandSweep (memory ~ 40 bytes each)
+
+
+def split_points(vertices: np.ndarray, faces: np.ndarray, max_edge: float) -> np.ndarray:
+    """(N, 3) float64 vertices of the mesh after splitting every edge longer than ``max_edge`` (m)."""
+    v, _ = trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=max_edge, max_iter=30)
+    return np.asarray(v, dtype=np.float64)
+
+
+def _pack(bits: np.ndarray) -> np.ndarray:
+    """(..., K) bool -> (..., W) uint64 words, bit k of the packed string = angle k."""
+    k = bits.shape[-1]
+    words = -(-k // 64)
+    padded = np.zeros(bits.shape[:-1] + (words * 64,), dtype=bool)
+    padded[..., :k] = bits
+    return np.packbits(padded, axis=-1, bitorder="little").view(np.uint64)
+
+
+def _unpack(words: np.ndarray, k: int) -> np.ndarray:
+    """(..., W) uint64 -> (..., K) bool."""
+    return np.unpackbits(words.view(np.uint8), axis=-1, bitorder="little")[..., :k].astype(bool)
+
+
+class HandSweep:
+    """Which approach angles of the hand collide with points, all angles at once.
+
+    In a pair's frame (y = grasp vector g, approach z_k = cos t_k e1 + sin t_k e2,
+    t_k = 2 pi k / K) a point at r from the grasp centre has TCP coordinates
+    y = r.g, z = rho cos(phi - t_k), x = rho sin(phi - t_k), with (rho, phi) the
+    polar coordinates of (r.e1, r.e2). So whether a point is inside a box's
+    x-z rectangle at angle k depends on (rho, phi) only: a table over
+    (rho, phi) bins holds the set of colliding angles as bits, made
+    conservative by inflating the rectangles by the bin size. The y extent is
+    tested exactly (fingers move with the opening).
+
+    num_angles: K; margin: inflation of every box (m) on all sides.
+    """
+
+    def __init__(self, num_angles: int, margin: float):
+        self.k = int(num_angles)
+        self.margin = float(margin)
+        boxes = gripper.hand_boxes(0.0)  # (3, 2, 3) palm, left, right; only y moves with the opening
+        self.y0 = boxes[:, :, 1].copy()  # (3, 2) y ranges at zero opening
+        self.side = np.array([0.0, 0.5, -0.5])  # y shift per unit opening
+        self.tables, self.rho_max = _sweep_tables(self.k, round(self.margin, 6))
+        self.phi_bins = self.tables.shape[2]
+        self.flat_tables = self.tables.reshape(3, -1, self.tables.shape[-1])  # (3, R * PHI, W)
+        # every point in a box lies in this y band (the palm's, which spans the fingers at any opening)
+        top = boxes[1:, :, 1] + 0.5 * gripper.MAX_WIDTH * self.side[1:, None]
+        self.band = (min(self.y0[0, 0], top.min()) - self.margin, max(self.y0[0, 1], top.max()) + self.margin)
+        if self.band != (self.y0[0, 0] - self.margin, self.y0[0, 1] + self.margin):
+            raise ValueError("HandSweep: the fingers reach past the palm along y")
+        xz = boxes[1:, :, [0, 2]]
+        self.finger_rho = float(np.sqrt((np.abs(xz).max(axis=1) ** 2).sum(axis=1)).max() + self.margin + 2 * RHO_BIN)
+
+    def collisions(self, centres, g, e1, e2, openings, points, pair_owner=None, point_owner=None) -> np.ndarray:
+        """(P, K) bool: approach k of pair p puts a point inside an (inflated) hand box.
+
+        centres, g, e1, e2: (P, 3) grasp centres, unit grasp vectors and approach
+        basis, world; openings: (P,) hand openings (m), at most MAX_WIDTH;
+        points: (N, 3) world. pair_owner (P,), point_owner (N,): ints; a pair
+        ignores the points of its own owner (its object, whose collisions its
+        labels already hold).
+        """
+        P = len(centres)
+        hit = np.zeros((P, self.tables.shape[-1]), dtype=np.uint64)
+        if P == 0 or len(points) == 0:
+            return _unpack(hit, self.k)
+        pts = np.asarray(points, dtype=np.float32)
+        pair_owner = np.full(P, -2) if pair_owner is None else np.asarray(pair_owner)
+        point_owner = np.full(len(pts), -1) if point_owner is None else np.asarray(point_owner)
+        reach = float(np.hypot(max(-self.band[0], self.band[1]), self.rho_max))  # farthest a box point gets
+        cell_size = 0.25 * reach
+        cells = np.floor(centres / cell_size).astype(np.int64)
+        order = np.lexsort(cells.T[::-1])
+        bounds = np.flatnonzero(np.r_[True, np.any(np.diff(cells[order], axis=0) != 0, axis=1), True])
+        for a, b in zip(bounds[:-1], bounds[1:]):  # pairs of one cell share the points near it
+            idx = order[a:b]
+            mid = centres[idx].mean(axis=0)
+            radius = reach + np.linalg.norm(centres[idx] - mid, axis=1).max()
+            near = np.flatnonzero(np.sum((pts - mid.astype(np.float32)) ** 2, axis=1) <= radius ** 2)
+            if len(near) == 0:
+                continue
+            step = max(1, CHUNK_ELEMENTS // len(near))
+            for s in range(0, len(idx), step):
+                sub = idx[s:s + step]
+                hit[sub] = self._chunk(centres[sub], g[sub], e1[sub], e2[sub], openings[sub], pts[near],
+                                       pair_owner[sub], point_owner[near])
+        return _unpack(hit, self.k)
+
+    def _chunk(self, c, g, e1, e2, openings, pts, pair_owner, point_owner) -> np.ndarray:
+        f32 = np.float32
+        C, N = len(c), len(pts)
+        basis = np.concatenate([g, e1, e2]).astype(f32)  # (3C, 3)
+        offset = np.concatenate([np.sum(g * c, 1), np.sum(e1 * c, 1), np.sum(e2 * c, 1)]).astype(f32)
+        YAB = basis @ pts.T  # (3C, N): y, a, b of every point in every pair's frame
+        YAB -= offset[:, None]
+        Y, A, B = YAB[:C], YAB[C:2 * C], YAB[2 * C:]
+        R2 = A * A
+        R2 += B * B
+        cand = R2 < f32(self.rho_max ** 2)
+        cand &= Y >= f32(self.band[0])
+        cand &= Y <= f32(self.band[1])
+        cand &= point_owner.astype(np.int32)[None, :] != pair_owner.astype(np.int32)[:, None]
+        ci, ni = np.nonzero(cand)  # sorted by pair
+        out = np.zeros((C, self.tables.shape[-1]), dtype=np.uint64)
+        if len(ci) == 0:
+            return out
+        flat = ci * N + ni
+        rho = np.sqrt(R2.ravel()[flat])
+        rho_bin = np.minimum((rho * f32(1.0 / RHO_BIN)).astype(np.int64), self.tables.shape[1] - 1)
+        phi_bin = (np.arctan2(B.ravel()[flat], A.ravel()[flat]) * f32(self.phi_bins / (2 * np.pi))).astype(np.int64)
+        phi_bin = np.where(phi_bin < 0, phi_bin + self.phi_bins - 1, phi_bin)  # truncation -> floor below 0
+        cell = rho_bin * self.phi_bins + phi_bin
+        words = np.take(self.flat_tables[0], cell, axis=0)  # palm: its y range is the band itself
+        fingers = np.flatnonzero(rho < f32(self.finger_rho))
+        if len(fingers):
+            y = Y.ravel()[flat[fingers]]
+            shift = 0.5 * openings[ci[fingers]]
+            for box in (1, 2):
+                lo = self.y0[box, 0] + self.side[box] * 2 * shift - self.margin
+                hi = self.y0[box, 1] + self.side[box] * 2 * shift + self.margin
+                inside = fingers[(y >= lo) & (y <= hi)]
+                words[inside] |= np.take(self.flat_tables[box], cell[inside], axis=0)
+        starts = np.flatnonzero(np.r_[True, ci[1:] != ci[:-1]])
+        out[ci[starts]] = np.bitwise_or.reduceat(words, starts, axis=0)
+        return out
+
+
+@lru_cache(maxsize=8)
+def _sweep_tables(num_angles: int, margin: float) -> tuple[np.ndarray, float]:
+    """(3, R, PHI, W) uint64 colliding-angle bits per (box, rho bin, phi bin), and rho_max (m)."""
+    boxes = gripper.hand_boxes(0.0)
+    xz = boxes[:, :, [0, 2]]  # (3, 2, 2) x-z rectangles in the TCP frame
+    corners = np.abs(xz).max(axis=1)
+    rho_max = float(np.sqrt((corners ** 2).sum(axis=1)).max() + margin + 2 * RHO_BIN)
+    nr = int(np.ceil(rho_max / RHO_BIN))
+    nphi = PHI_BINS_PER_ANGLE * num_angles
+    rho = (np.arange(nr) + 0.5) * RHO_BIN  # (R,)
+    dphi = 2 * np.pi / nphi
+    phi = (np.arange(nphi) + 0.5) * dphi  # (PHI,)
+    t = 2 * np.pi * np.arange(num_angles) / num_angles  # (K,)
+    cell = np.sqrt((0.5 * RHO_BIN) ** 2 + ((rho + 0.5 * RHO_BIN) * 0.5 * dphi) ** 2)  # (R,) half-diagonal of a bin
+    psi = phi[:, None] - t[None, :]  # (PHI, K)
+    x = rho[:, None, None] * np.sin(psi)[None]  # (R, PHI, K)
+    z = rho[:, None, None] * np.cos(psi)[None]
+    grow = (margin + cell)[:, None, None]
+    tables = []
+    for (xlo, zlo), (xhi, zhi) in xz:
+        inside = (x >= xlo - grow) & (x <= xhi + grow) & (z >= zlo - grow) & (z <= zhi + grow)
+        tables.append(_pack(inside))
+    return np.stack(tables), rho_max

@@ -192,6 +192,55 @@ def show_scene_cmd(
         _fail(exc)
 
 
+@app.command("eval-clutter")
+def eval_clutter_cmd(
+    objects: ObjectsOpt,
+    out: Annotated[Path, typer.Option("--out", help="Output folder: results.json, rounds/, png/.")],
+    scorer: Annotated[str, typer.Option("--scorer", help="cpn | antipodal | random.")] = "cpn",
+    checkpoint: Annotated[Optional[Path], typer.Option("--checkpoint", help="CPN checkpoint (default: the "
+                                                       "shipped assets/cpn.pt).")] = None,
+    robot: Annotated[Optional[str], typer.Option("--robot", help="arm (closed loop, Panda arm) | hand (VGN "
+                                                 "protocol, floating hand).")] = None,
+    mode: Annotated[Optional[str], typer.Option("--mode", help="pile | packed | stacked.")] = None,
+    num_objects: Annotated[Optional[str], typer.Option("--num-objects", help="Objects per round (a comma "
+                                                       "list is cycled over the rounds).")] = None,
+    rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, help="Rounds (or, with --single, "
+                                                  "trials per object).")] = None,
+    noise: Annotated[Optional[bool], typer.Option("--noise/--no-noise", help="Kinect noise (default: on with "
+                                                  "the arm, off with the hand).")] = None,
+    single: Annotated[bool, typer.Option("--single", help="Each object alone, several trials each.")] = False,
+    open_loop: Annotated[bool, typer.Option("--open-loop", help="Arm: fuse the make-scenes views, plan once.")] = False,
+    config: ConfigOpt = None,
+    workers: WorkersOpt = 1,
+    shard: ShardOpt = None,
+    seed: SeedOpt = 0,
+    device: Annotated[Optional[str], typer.Option("--device", help="cpu | cuda (default: cuda if present).")] = None,
+):
+    """Clutter removal in simulation: detect, grasp, remove, round after round; writes results.json."""
+    from cpn_data.batch import parse_shard
+    from cpn_eval.clutter import evaluate
+    from cpn_eval.detect import DEFAULT_CHECKPOINT, _device
+    from cpn_eval.eval_metrics import table
+
+    try:
+        key = "eval.single_trials" if single else "eval.rounds"
+        cfg = _config(config, **{"eval.robot": robot, "eval.mode": mode, "eval.num_objects": _counts(num_objects),
+                                 key: rounds})
+        if scorer == "cpn" and checkpoint is None:
+            checkpoint = DEFAULT_CHECKPOINT
+        results = evaluate(cfg, objects, out, scorer=scorer, checkpoint=checkpoint if scorer == "cpn" else None,
+                           device=_device(device), noise_on=noise, single=single, open_loop=open_loop,
+                           workers=workers, shard=parse_shard(shard), seed=seed)
+    except (CpnError, OSError) as exc:
+        _fail(exc)
+    s = results["summary"]
+    if "by_count" in results:
+        for line in table(s, results["by_count"]):
+            typer.echo(line)
+    typer.echo(f"GSR {s['gsr']}  DR {s['dr']}  ({s['attempts']} attempts, {s['rounds']} rounds, "
+               f"{s['seconds_per_attempt']} s per attempt) -> {Path(out) / 'results.json'}")
+
+
 def main() -> None:  # pragma: no cover
     app()
 

@@ -245,12 +245,83 @@ class DetectConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    rounds: int = 10
-    num_objects: int = 5
-    mode: str = "pile"
-    robot: str = "arm"  # arm | hand
-    max_attempts_factor: int = 2  # attempts per round = factor * objects
-    max_failures: int = 2  # consecutive failures that end a round
+    # the protocol (cpn eval-clutter; README "cpn eval-clutter")
+    rounds: int = 10  # rounds per run (round k is seeded with [seed, k])
+    num_objects: tuple[int, ...] = (5,)  # objects placed per round, cycled over the rounds
+    mode: str = "pile"  # pile | packed | stacked
+    robot: str = "arm"  # arm (closed loop on the Panda arm) | hand (the VGN protocol, a floating Panda hand)
+    arm_noise: bool = True  # Kinect noise on the wrist camera's depth (--robot arm)
+    hand_noise: bool = False  # Kinect noise on the six views of --robot hand (the VGN protocol renders clean depth)
+    max_failures: int = 2  # consecutive failed attempts that end a round
+    max_attempts_factor: int = 2  # a round ends after factor * objects attempts (a bound, rarely reached)
+    single_trials: int = 10  # --single: trials per object, each from a new random pose
+    max_width: float = 0.08  # gripper opening limit (m); the EGAD study of the paper uses 0.07
+    pile_scale: tuple[float, float] = (0.8, 1.0)  # pile/stacked: object scale ~ U(lo, hi) (VGN)
+    packed_scale: tuple[float, float] = (0.7, 0.9)  # packed: object scale ~ U(lo, hi) (VGN)
+    png_attempts: int = 3  # PNGs of the first attempts of each round file (scene, TSDF surface, grasp)
+    # physics of grasping (README: why these values)
+    finger_friction: float = 1.5  # lateral friction of the finger pads
+    finger_force: float = 40.0  # N per finger, position control
+    finger_speed: float = 0.1  # m/s per finger while opening/closing
+    close_time: float = 0.5  # s allowed for the fingers to close on the object
+    pregrasp_distance: float = 0.05  # the pre-grasp is this far back along the approach (m)
+    lift_height: float = 0.1  # retreat / lift distance (m)
+    side_angle: float = 60.0  # approaches more than this from vertical lift straight up (deg, VGN)
+    success_opening: float = 0.1  # held when the fingers stay open by more than this share of max_width
+    # --robot hand: the VGN workspace and cameras
+    workspace: float = 0.3  # cube side (m), centred on the TSDF grid's x-y centre, table 0.05 m above its floor
+    hand_views: int = 6  # views on a circle ...
+    hand_radius: float = 0.6  # ... of this radius (m) ...
+    hand_polar: float = 30.0  # ... at this angle from the vertical (deg), around the workspace's floor centre
+    hand_width: int = 640  # image size (px)
+    hand_height: int = 480
+    hand_focal: float = 540.0  # fx = fy (px)
+    hand_step: float = 0.002  # the floating hand moves in steps of this length (m)
+    hand_force: float = 300.0  # N, the constraint that moves the floating hand
+    # --robot arm: the Panda arm, its wrist camera and the controller (paper appendix, Eq. 1)
+    arm_reach: float = 0.55  # the arm base stands this far (m) from the tray centre along -x
+    home_height: float = 0.45  # TCP height (m) above the table at the start of an attempt
+    camera_offset: tuple[float, float, float] = (0.06, 0.0, 0.0)  # wrist camera in the hand frame (m)
+    camera_width: int = 320  # wrist camera image (px)
+    camera_height: int = 240
+    camera_fov: float = 42.0  # vertical field of view (deg)
+    camera_min_depth: float = 0.15  # nearer depth is dropped: the fingers are in the wrist camera's view (m)
+    render_rate: float = 8.0  # wrist camera frames fused per simulated second
+    plan_rate: float = 4.0  # detector calls per simulated second while approaching
+    control_rate: float = 60.0  # controller updates per simulated second
+    gain: float = 4.0  # lambda of Eq. 1 (1/s)
+    damping: float = 0.01  # damping of the least squares (J^T J + damping I)
+    max_speed: float = 0.3  # TCP speed limit (m/s)
+    max_angular_speed: float = 1.5  # TCP angular speed limit (rad/s)
+    min_height: float = 0.25  # below this TCP height (m) the target becomes the pre-grasp pose
+    tolerance: float = 0.002  # a target pose is reached within this distance (m) ...
+    angle_tolerance: float = 2.0  # ... and this angle (deg)
+    move_timeout: float = 4.0  # simulated seconds allowed to reach one target
+    attempt_timeout: float = 15.0  # simulated seconds allowed for one attempt
+    joint_margin: float = 0.01  # a joint closer than this to its limit (rad) ends the attempt
+
+    def __post_init__(self):
+        if self.mode not in ("pile", "packed", "stacked"):
+            raise ConfigError(f"eval.mode must be pile, packed or stacked, got '{self.mode}'")
+        if self.robot not in ("arm", "hand"):
+            raise ConfigError(f"eval.robot must be arm or hand, got '{self.robot}'")
+        if not self.num_objects or min(self.num_objects) < 1:
+            raise ConfigError(f"eval.num_objects must be positive counts, got {list(self.num_objects)}")
+        _positive(self, "eval", "rounds", "max_failures", "max_attempts_factor", "single_trials", "max_width",
+                  "finger_friction", "finger_force", "finger_speed", "close_time", "lift_height", "side_angle",
+                  "workspace", "hand_views", "hand_radius", "hand_width", "hand_height", "hand_focal", "hand_step",
+                  "hand_force", "arm_reach", "home_height", "camera_width", "camera_height", "camera_fov",
+                  "render_rate", "plan_rate", "control_rate", "gain", "damping", "max_speed",
+                  "max_angular_speed", "min_height", "tolerance", "angle_tolerance", "move_timeout",
+                  "attempt_timeout")
+        _nonnegative(self, "eval", "png_attempts", "pregrasp_distance", "success_opening", "hand_polar",
+                     "camera_min_depth", "joint_margin")
+        if self.max_width > 0.08 + 1e-9:
+            raise ConfigError(f"eval.max_width must be at most the Panda's 0.08 m, got {self.max_width!r}")
+        for key in ("pile_scale", "packed_scale"):
+            lo, hi = getattr(self, key)
+            if not 0 < lo <= hi:
+                raise ConfigError(f"eval.{key} must be (low, high) with 0 < low <= high, got {[lo, hi]}")
 
 
 @dataclass(frozen=True)

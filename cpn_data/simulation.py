@@ -8,6 +8,7 @@ outwards around a square floor that is the table top itself.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -103,6 +104,9 @@ class Body:
     def set_velocity(self, linear, angular=(0.0, 0.0, 0.0)) -> None:
         pybullet.resetBaseVelocity(self.uid, list(linear), list(angular), physicsClientId=self.world.client)
 
+    def set_friction(self, friction: float) -> None:
+        pybullet.changeDynamics(self.uid, -1, lateralFriction=friction, physicsClientId=self.world.client)
+
     def aabb(self) -> np.ndarray:
         """(2, 3) world-frame axis-aligned bounds of the collision shape."""
         lo, hi = pybullet.getAABB(self.uid, physicsClientId=self.world.client)
@@ -121,6 +125,7 @@ class World:
         self.static: list[Body] = []
         self.tray: Tray | None = None
         self.table: Body | None = None
+        self.robots: dict[str, int] = {}  # URDF bodies with joints (cpn_eval.panda), by name
 
     def __enter__(self):
         return self
@@ -178,13 +183,15 @@ class World:
 
     def add_object(self, name: str, vertices: np.ndarray, faces: np.ndarray, collision_file: Path | None,
                    T_world_body: np.ndarray, mass: float, centre_of_mass: np.ndarray,
-                   rgba=(0.8, 0.3, 0.3, 1.0), friction: float = 0.5, static: bool = False) -> Body:
+                   rgba=(0.8, 0.3, 0.3, 1.0), friction: float = 0.5, static: bool = False,
+                   collision_scale: float = 1.0) -> Body:
         """A mesh body: visual = the exact mesh, collision = the convex parts in ``collision_file``.
 
         vertices: (V, 3) float, faces: (F, 3) int, object frame, metres. collision_file:
         an OBJ whose objects ("o" groups) are convex parts; PyBullet makes a compound of their
         hulls, or None for a static body that is only seen. centre_of_mass: (3,) object
-        frame. ``static`` makes a fixed body (mass 0).
+        frame. ``static`` makes a fixed body (mass 0). ``collision_scale``: uniform scale
+        applied to the parts of ``collision_file`` (a scaled copy of a cached decomposition).
         """
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces, dtype=np.int64)
@@ -194,7 +201,7 @@ class World:
             col, static = -1, True
         else:
             col = pybullet.createCollisionShape(pybullet.GEOM_MESH, fileName=str(collision_file),
-                                                physicsClientId=self.client)
+                                                meshScale=[collision_scale] * 3, physicsClientId=self.client)
         vis = pybullet.createVisualShape(pybullet.GEOM_MESH, vertices=vertices.tolist(),
                                          indices=faces.reshape(-1).tolist(), rgbaColor=list(rgba),
                                          physicsClientId=self.client)
@@ -209,6 +216,33 @@ class World:
         body = Body(self, uid, name, T_body_com, static=static)
         (self.static if static else self.bodies).append(body)
         return body
+
+    def add_urdf(self, name: str, path: Path, T_world_base: np.ndarray, fixed: bool = False) -> int:
+        """Load a URDF (a robot); returns its PyBullet id, for the robot classes that wrap it.
+
+        T_world_base: (4, 4) pose of the URDF's base link frame. The body is not a
+        :class:`Body` (it has joints); :mod:`cpn_eval.panda` hides its ids.
+        """
+        T = np.asarray(T_world_base, dtype=np.float64)
+        uid = pybullet.loadURDF(str(path), T[:3, 3].tolist(), matrix_to_quat(T[:3, :3]).tolist(),
+                                useFixedBase=fixed, flags=pybullet.URDF_USE_INERTIA_FROM_FILE,
+                                physicsClientId=self.client)
+        if uid < 0:
+            raise RuntimeError(f"{name}: pybullet could not load {path}")
+        self.robots[name] = uid
+        return uid
+
+    def contacts(self, uid: int) -> list[tuple[int, int, int]]:
+        """Contacts of body ``uid`` after the last step: [(link of uid, other body id, its link), ...]."""
+        pts = pybullet.getContactPoints(bodyA=uid, physicsClientId=self.client)
+        return sorted({(int(c[3]), int(c[2]), int(c[4])) for c in pts})
+
+    def body_by_uid(self, uid: int) -> Body | None:
+        """The :class:`Body` (dynamic or static) with PyBullet id ``uid``, or None (a robot, or removed)."""
+        for body in self.bodies + self.static:
+            if body.uid == uid:
+                return body
+        return None
 
     def remove(self, body: Body) -> None:
         pybullet.removeBody(body.uid, physicsClientId=self.client)
@@ -295,10 +329,18 @@ class ObjectShape:
     centre_of_mass: np.ndarray
     radius: float
     rgba: tuple = (0.8, 0.3, 0.3, 1.0)
+    collision_scale: float = 1.0  # scale applied to the parts of collision_file on load
 
     def add_to(self, world: World, T_world_body: np.ndarray, friction: float) -> Body:
         return world.add_object(self.name, self.vertices, self.faces, self.collision_file, T_world_body,
-                                self.mass, self.centre_of_mass, self.rgba, friction)
+                                self.mass, self.centre_of_mass, self.rgba, friction,
+                                collision_scale=self.collision_scale)
+
+    def scaled(self, s: float) -> "ObjectShape":
+        """A copy uniformly scaled by ``s`` (mass by s^3); the collision file is reused, scaled on load."""
+        return dataclasses.replace(self, vertices=self.vertices * s, centre_of_mass=self.centre_of_mass * s,
+                                   radius=self.radius * s, mass=self.mass * s ** 3,
+                                   collision_scale=self.collision_scale * s)
 
 
 def _pose_with_com_at(shape: ObjectShape, R: np.ndarray, position) -> np.ndarray:

@@ -291,8 +291,10 @@ class EvalConfig:
     control_rate: float = 60.0  # controller updates per simulated second
     gain: float = 4.0  # lambda of Eq. 1 (1/s)
     damping: float = 0.01  # damping of the least squares (J^T J + damping I)
+    nullspace_gain: float = 1.0  # joints drift to mid-range in the Jacobian's null space at this rate (1/s)
     max_speed: float = 0.3  # TCP speed limit (m/s)
     max_angular_speed: float = 1.5  # TCP angular speed limit (rad/s)
+    search_radius: float = 0.12  # before a first grasp the TCP circles home at this radius (m), once
     min_height: float = 0.25  # below this TCP height (m) the target becomes the pre-grasp pose
     tolerance: float = 0.002  # a target pose is reached within this distance (m) ...
     angle_tolerance: float = 2.0  # ... and this angle (deg)
@@ -312,9 +314,9 @@ class EvalConfig:
                   "workspace", "hand_views", "hand_radius", "hand_width", "hand_height", "hand_focal", "hand_step",
                   "hand_force", "arm_reach", "home_height", "camera_width", "camera_height", "camera_fov",
                   "render_rate", "plan_rate", "control_rate", "gain", "damping", "max_speed",
-                  "max_angular_speed", "min_height", "tolerance", "angle_tolerance", "move_timeout",
+                  "max_angular_speed", "search_radius", "min_height", "tolerance", "angle_tolerance", "move_timeout",
                   "attempt_timeout")
-        _nonnegative(self, "eval", "png_attempts", "pregrasp_distance", "success_opening", "hand_polar",
+        _nonnegative(self, "eval", "png_attempts", "nullspace_gain", "pregrasp_distance", "success_opening", "hand_polar",
                      "camera_min_depth", "joint_margin")
         if self.max_width > 0.08 + 1e-9:
             raise ConfigError(f"eval.max_width must be at most the Panda's 0.08 m, got {self.max_width!r}")

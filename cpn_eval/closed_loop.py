@@ -4,7 +4,10 @@ An attempt starts at the home pose (:func:`cpn_eval.clutter.home_pose`) with an
 empty TSDF. Every control period the arm follows Eq. 1
 (:class:`cpn_eval.grasping.ArmMotion`); wrist-camera frames are fused at
 ``eval.render_rate`` and the detector re-plans at ``eval.plan_rate`` on the
-latest TSDF. While the TCP is above ``eval.min_height`` the position target
+latest TSDF. Until a first grasp is found the TCP circles the home pose
+(``eval.search_radius``) so the camera sees the scene from several sides; a
+full circle without any grasp ends the attempt (``no_grasp``). While the TCP
+is above ``eval.min_height`` the position target
 is the pre-grasp of the latest best grasp and the orientation target keeps
 the camera's optical axis on the centre of the workspace floor (so every
 frame adds views of the scene). Below that height the target becomes the
@@ -34,7 +37,7 @@ from cpn_eval.volume import Volume
 # Camera axes in the hand frame (OpenCV: x right, y down, z forward = the hand's approach axis).
 R_HAND_CAM = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 FIRST_PLAN_FRAMES = 2  # frames fused before the first detector call
-NO_GRASP_AFTER = 3  # detector calls without a grasp, with the arm at home, before the attempt ends as no_grasp
+NO_GRASP_AFTER = 3  # detector calls without a grasp (and a full search circle) before an attempt ends as no_grasp
 
 
 def wrist_camera(ecfg) -> tuple[np.ndarray, np.ndarray]:
@@ -89,11 +92,14 @@ class _Loop:
         else:
             self.empty_plans += 1
 
-    def observe_target(self) -> np.ndarray:
-        """Position: the best pre-grasp (home before any plan); orientation: camera on the floor centre."""
+    def observe_target(self, clock: float) -> np.ndarray:
+        """Position: the best pre-grasp (before any grasp, a circle of radius ``eval.search_radius``
+        around home, at the speed limit); orientation: the camera on the workspace floor centre."""
         T_tcp = self.arm.tcp_pose()
         if self.best is None:
-            p = self.home[:3, 3]
+            r = min(self.e.search_radius, self.e.max_speed * clock)  # out to the circle, then around it
+            phi = max(0.0, clock * self.e.max_speed - self.e.search_radius) / max(self.e.search_radius, 1e-9)
+            p = self.home[:3, 3] + r * np.array([-np.cos(phi), np.sin(phi), 0.0])
         else:
             p = pregrasp_pose(self.best.pose, self.e.pregrasp_distance)[:3, 3]
         T_cam = T_tcp @ self.T_tcp_cam
@@ -108,16 +114,18 @@ def closed_loop_attempt(job, world, arm, detector, rng) -> tuple:
     motion = ArmMotion(world, arm, job.cfg, loop.on_period)
     loop.on_period(motion)  # the first frame, at the home pose
     while True:
-        if loop.best is None and loop.empty_plans >= NO_GRASP_AFTER:
+        searched = motion.clock * e.max_speed > e.search_radius * (1.0 + 2.0 * np.pi)  # one full circle
+        if loop.best is None and searched and loop.empty_plans >= NO_GRASP_AFTER:
             return None, Outcome(False, "no_grasp"), loop.result, dict(loop.ms, frames=loop.frames)
         if motion.clock > e.attempt_timeout:
             return loop.best, Outcome(False, "timeout"), loop.result, dict(loop.ms, frames=loop.frames)
         if loop.best is not None and arm.tcp_pose()[2, 3] < e.min_height:
             break
-        target = loop.observe_target()
+        target = loop.observe_target(motion.clock)
         reason = motion.period_step(target) or motion.contact_reason(objects_allowed=False)
         if reason is not None:
-            return loop.best, Outcome(False, reason), loop.result, dict(loop.ms, frames=loop.frames)
+            detail = f"joints {[j + 1 for j in motion.limited]}" if reason == "joint_limit" else ""
+            return loop.best, Outcome(False, reason, detail=detail), loop.result, dict(loop.ms, frames=loop.frames)
         if loop.best is not None and np.linalg.norm(target[:3, 3] - arm.tcp_pose()[:3, 3]) < 0.01:
             break  # at the pre-grasp position while still above min_height (a tall object)
     loop.planning = False

@@ -230,8 +230,8 @@ def run_attempts(job: EvalJob, world, index: int, rng, max_attempts: int, name: 
         clutter_scene.wait_to_rest(world, 1.0)
         gone += clutter_scene.remove_outside(world, cfg)
         timing["total"] = 1e3 * (time.perf_counter() - t0)
-        record = {"grasp": _grasp_record(grasp), "success": outcome.success, "reason": outcome.reason,
-                  "held": outcome.held, "opening": round(outcome.opening, 4), "fell_out": gone,
+        record = {"grasp": _grasp_record(grasp), "success": bool(outcome.success), "reason": outcome.reason,
+                  "held": outcome.held, "opening": round(outcome.opening, 4), "detail": outcome.detail, "fell_out": gone,
                   "objects_left": len(world.bodies), "timing_ms": {k: round(v, 1) for k, v in timing.items()}}
         if index < PNG_ROUNDS and len(attempts) < e.png_attempts:
             record["png"] = _png(job, f"{name}_attempt_{len(attempts)}", result, grasp, outcome)

@@ -5,7 +5,9 @@
 J: (6, n) Jacobian of the TCP (linear rows first, world frame); r: the
 rotation error as a rotation vector, world frame. The twist lambda * error is
 clipped to speed limits before it is mapped to joint velocities, so a far
-target is approached at constant speed. Everything here is pure numpy; the
+target is approached at constant speed. A secondary task in the Jacobian's
+null space pulls the joints towards the middle of their range (it moves no
+part of the TCP), which keeps the wrist away from its limits. Everything here is pure numpy; the
 simulated arm is :class:`cpn_eval.panda.PandaArm`.
 """
 from __future__ import annotations
@@ -50,6 +52,12 @@ def dls_velocity(J: np.ndarray, twist: np.ndarray, damping: float) -> np.ndarray
     J = np.asarray(J, dtype=np.float64)
     n = J.shape[1]
     return np.linalg.solve(J.T @ J + damping * np.eye(n), J.T @ np.asarray(twist, dtype=np.float64))
+
+
+def nullspace_velocity(J: np.ndarray, dq_secondary: np.ndarray) -> np.ndarray:
+    """(n,) the part of ``dq_secondary`` that leaves the TCP still: (I - J^+ J) dq_secondary."""
+    J = np.asarray(J, dtype=np.float64)
+    return dq_secondary - np.linalg.pinv(J) @ (J @ dq_secondary)
 
 
 def reached(T_target: np.ndarray, T: np.ndarray, tolerance: float, angle_tolerance: float) -> bool:

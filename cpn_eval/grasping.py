@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cpn_data.geometry import make_transform
-from cpn_eval.controller import dls_velocity, flip_closer, limit_twist, pose_error, reached
+from cpn_eval.controller import dls_velocity, flip_closer, limit_twist, nullspace_velocity, pose_error, reached
 from cpn_eval.panda import FloatingHand, PandaArm
 
 HAND_SPEED = 0.1  # m/s of the floating hand's straight moves (VGN)
@@ -36,6 +36,7 @@ class Outcome:
     held: str | None = None  # name of the object lifted (and removed)
     opening: float = 0.0  # finger opening after the lift (m)
     timing_ms: dict = field(default_factory=dict)
+    detail: str = ""  # e.g. which joints were at their limit
 
 
 def opening_for(grasp, cfg) -> float:
@@ -91,7 +92,7 @@ def execute_hand(world, grasp, cfg) -> Outcome:
         hand.move_line(retreat_pose(T_grasp, e.lift_height, e.side_angle), HAND_SPEED)
         opening = hand.fingers.opening()
         held = _held_object(world, hand.touching())
-        ok = held is not None and opening > e.success_opening * e.max_width
+        ok = bool(held is not None and opening > e.success_opening * e.max_width)
         name = held.name if ok else None
         if ok:
             world.remove(held)
@@ -118,16 +119,25 @@ class ArmMotion:
         self.period = self.sub * world.time_step
         self.on_period = on_period
         self.clock = 0.0  # simulated seconds of motion
+        self.limited: list[int] = []  # joints at their limit when a move ended with joint_limit
 
     def velocity_towards(self, T_target: np.ndarray) -> np.ndarray:
+        """Eq. 1, plus a null-space pull of the joints towards the middle of their range."""
         twist = limit_twist(self.e.gain * pose_error(T_target, self.arm.tcp_pose()), self.e.max_speed,
                             self.e.max_angular_speed)
-        return dls_velocity(self.arm.jacobian(), twist, self.e.damping)
+        J = self.arm.jacobian()
+        dq = dls_velocity(J, twist, self.e.damping)
+        if self.e.nullspace_gain > 0:
+            q = self.arm.q()
+            centre = 0.5 * (self.arm.lower + self.arm.upper)
+            dq = dq + nullspace_velocity(J, self.e.nullspace_gain * (centre - q) / (self.arm.upper - self.arm.lower))
+        return dq
 
     def period_step(self, T_target: np.ndarray) -> str | None:
         """One control period towards T_target; returns a failure reason (joint_limit) or None."""
         dq = self.velocity_towards(T_target)
-        if self.arm.at_joint_limit(dq, self.e.joint_margin):
+        self.limited = self.arm.at_joint_limit(dq, self.e.joint_margin)
+        if self.limited:
             self.arm.set_joint_velocities(np.zeros(7))
             return "joint_limit"
         self.arm.set_joint_velocities(dq)
@@ -201,7 +211,8 @@ def grasp_with_arm(motion: ArmMotion, grasp, cfg, to_pregrasp: bool = True) -> O
     T_grasp = flip_closer(grasp.pose, arm.tcp_pose()[:3, :3])
 
     def done(ok, reason, held=None, opening=0.0):
-        return Outcome(ok, reason, held, opening, {"execute": 1e3 * (time.perf_counter() - t0)})
+        detail = f"joints {[j + 1 for j in motion.limited]}" if reason == "joint_limit" else ""
+        return Outcome(ok, reason, held, opening, {"execute": 1e3 * (time.perf_counter() - t0)}, detail)
 
     arm.fingers.command(opening_for(grasp, cfg))
     if to_pregrasp:
@@ -223,7 +234,7 @@ def grasp_with_arm(motion: ArmMotion, grasp, cfg, to_pregrasp: bool = True) -> O
     motion.hold(0.2)
     opening = arm.fingers.opening()
     held = _held_object(world, sorted(arm.touching()[2]))
-    ok = (held is not None and opening > e.success_opening * e.max_width
+    ok = bool(held is not None and opening > e.success_opening * e.max_width
           and (touched is None or held is not touched or held.centre_of_mass()[2] - z0 > 0.5 * e.lift_height))
     name = held.name if ok else None
     if ok:

@@ -113,10 +113,11 @@ class PandaArm:
                                            targetVelocities=[float(v) for v in dq], forces=self.max_force.tolist(),
                                            physicsClientId=self.client)
 
-    def at_joint_limit(self, dq: np.ndarray, margin: float) -> bool:
-        """Whether a joint is within ``margin`` (rad) of a limit and ``dq`` pushes it further."""
+    def at_joint_limit(self, dq: np.ndarray, margin: float) -> list[int]:
+        """Joints (0-based) within ``margin`` (rad) of a limit that ``dq`` pushes further (empty: none)."""
         q = self.q()
-        return bool(np.any((q < self.lower + margin) & (dq < 0)) or np.any((q > self.upper - margin) & (dq > 0)))
+        return [int(j) for j in np.flatnonzero(((q < self.lower + margin) & (dq < 0)) |
+                                               ((q > self.upper - margin) & (dq > 0)))]
 
     def solve_ik(self, T_world_tcp: np.ndarray, damping: float = 1e-4, iterations: int = 300,
                  tolerance: float = 1e-4) -> bool:

@@ -5,6 +5,10 @@ Every command reads one TOML profile (``configs/default.toml`` by default,
 to one dataclass below; a key the dataclass does not know, or a value of the
 wrong type, raises :class:`ConfigError` naming the file and the key. Each
 stage owns its section; fields carry a comment with unit and meaning.
+
+The dataclass defaults *are* the default profile (``default.toml`` spells them
+out; a test keeps the two equal), so a file that sets only some keys means
+"the default profile except these keys".
 """
 from __future__ import annotations
 
@@ -21,9 +25,9 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from cpn_data.errors import ConfigError
+from cpn_data.resources import PROJECT_ROOT, shipped
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CONFIG = PROJECT_ROOT / "configs" / "default.toml"
+DEFAULT_CONFIG = shipped("configs/default.toml")
 
 
 @dataclass(frozen=True)
@@ -40,7 +44,7 @@ class ObjectsConfig:
 @dataclass(frozen=True)
 class LabelsConfig:
     max_edge: float = 0.004  # subdivision: maximum edge length (m)
-    max_pairs: int = 1500  # contact pairs sampled per object (vertices drawn by surface area)
+    max_pairs: int = 1000  # contact pairs sampled per object (vertices drawn by surface area)
     friction: float = 0.3  # Coulomb friction coefficient; cone half-angle atan(0.3) = 16.7 deg
     approach_angles: int = 64  # approach directions tested around each grasp vector, over 2*pi
     width_margin: float = 0.01  # the hand opens to width + margin (capped at the max width) before closing (m)
@@ -81,8 +85,8 @@ class TsdfConfig:
 class SceneConfig:
     mode: str = "pile"  # pile | packed | stacked
     num_objects: tuple[int, ...] = (5, 10, 15, 20)  # object counts, cycled over scenes
-    views: int = 20  # camera views per scene
-    save_views: tuple[int, ...] = (6, 11, 15, 20)  # write tsdf/<n> after fusing the first n views
+    views: int = 6  # camera views per scene (the paper: 20)
+    save_views: tuple[int, ...] = (2, 4, 6)  # write tsdf/<n> after fusing the first n views
     radius: tuple[float, float] = (0.5, 0.7)  # camera distance to the workspace centre (m)
     polar: tuple[float, float] = (0.0, 45.0)  # camera polar angle range (deg)
     width: int = 640  # image width (px)
@@ -187,8 +191,8 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 50
-    batch_size: int = 24  # volumes per optimisation step, over all processes under torchrun
+    epochs: int = 10  # the paper: 50
+    batch_size: int = 4  # volumes per optimisation step, over all processes under torchrun (the paper: 24)
     lr: float = 5e-4  # Adam learning rate
     weight_decay: float = 5e-4  # Adam (L2) weight decay
     lr_decay: float = 0.95  # exponential learning-rate decay per epoch

@@ -8,15 +8,15 @@ from pathlib import Path
 
 import torch
 
-from cpn_data.config import PROJECT_ROOT
 from cpn_data.errors import ConfigError, InputError
+from cpn_data.resources import shipped
 from cpn_data.store import read_scene_volume, scene_volume_keys
 from cpn_eval.detector import GraspDetector
 from cpn_eval.scorers import make_scorer
 from cpn_eval.volume import Volume
 
 # The checkpoint ``--scorer cpn`` uses when none is given (DESIGN.md section 2: assets/ ships one).
-DEFAULT_CHECKPOINT = PROJECT_ROOT / "assets" / "cpn.pt"
+DEFAULT_CHECKPOINT = shipped("assets/cpn.pt")
 CLEAN = ("tsdf_clean", "clean")
 
 

@@ -1,7 +1,7 @@
 """Config loading and validation."""
 import pytest
 
-from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, load_config, override
+from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, Config, load_config, override
 from cpn_data.errors import ConfigError
 
 
@@ -46,3 +46,18 @@ def test_override_wins_and_skips_none():
     new = override(cfg, **{"labels.max_pairs": 7, "labels.friction": None})
     assert new.labels.max_pairs == 7 and new.labels.friction == cfg.labels.friction
     assert cfg.labels.max_pairs != 7  # the original is untouched
+
+
+def test_the_dataclass_defaults_are_the_default_profile():
+    assert load_config(DEFAULT_CONFIG) == Config()
+    assert load_config() == Config()
+
+
+def test_a_partial_file_is_the_default_profile_except_its_keys(tmp_path):
+    p = tmp_path / "part.toml"
+    p.write_text("[tsdf]\nshape = [64, 64, 48]\n")
+    cfg = load_config(p)
+    default = load_config(DEFAULT_CONFIG)
+    assert cfg.tsdf.shape == (64, 64, 48)
+    assert cfg.scene == default.scene and cfg.train == default.train and cfg.labels == default.labels
+    assert (cfg.scene.views, cfg.train.batch_size, cfg.train.epochs, cfg.labels.max_pairs) == (6, 4, 10, 1000)

@@ -5,8 +5,10 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 CPN    := $(VENV)/bin/cpn
 DEMO   := out/demo
-# The CPU wheel of torch; a plain `torch` requirement would pull a multi-GB CUDA build.
+# torch first, from pip's configured index: on Linux x86_64 plain PyPI gives the CUDA build
+# (several GB with its nvidia-* wheels); TORCH_INDEX=https://download.pytorch.org/whl/cpu gives the CPU build.
 TORCH  := torch==2.13.0
+TORCH_INDEX ?=
 
 .PHONY: install demo test bench clean
 
@@ -15,7 +17,7 @@ install: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
-	$(PIP) install --quiet $(TORCH)
+	$(PIP) install --quiet $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) $(TORCH)
 	$(PIP) install --quiet -e '.[test]'
 	touch $@
 

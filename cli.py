@@ -90,6 +90,8 @@ def train_cmd(
     epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Epochs (total, also when resuming).")] = None,
     config: ConfigOpt = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from RUN/checkpoints/last.pt.")] = False,
+    init: Annotated[Optional[Path], typer.Option("--init", help="Start a new run from this model checkpoint "
+                                                 "(fine-tuning; its network settings and weights).")] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu or cuda (default: cuda if present).")] = None,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of init, shuffling, pairs, augmentation.")] = None,
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Volumes per step.")] = None,
@@ -101,7 +103,7 @@ def train_cmd(
     try:
         cfg = _config(config, **{"train.epochs": epochs, "train.seed": seed, "train.batch_size": batch_size,
                                  "train.num_workers": workers})
-        summary = train(cfg, data, run, resume=resume, device=device)
+        summary = train(cfg, data, run, resume=resume, device=device, init=init)
     except (CpnError, OSError) as exc:
         _fail(exc)
     if summary["rank"] == 0:

@@ -360,6 +360,26 @@ def load_config(path: str | Path | None = None) -> Config:
         raise ConfigError(f"{path}: {exc}") from None
 
 
+def settings_diff(stored: dict, current: dict, prefix: str = "", ignore: tuple[str, ...] = ()) -> list[str]:
+    """Dotted keys whose values differ between two nested settings dicts, as 'key (A before, B now)'.
+
+    Lists and tuples compare equal element by element; keys in ``ignore``
+    (dotted, e.g. ``"labels.png"``) are skipped.
+    """
+    stored, current = json.loads(json.dumps(stored)), json.loads(json.dumps(current))
+    out = []
+    for key in sorted(set(stored) | set(current)):
+        full = f"{prefix}{key}"
+        if full in ignore:
+            continue
+        a, b = stored.get(key, "unset"), current.get(key, "unset")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += settings_diff(a, b, full + ".", ignore)
+        elif a != b:
+            out.append(f"{full} ({json.dumps(a)} before, {json.dumps(b)} now)")
+    return out
+
+
 def override(cfg: Config, **settings) -> Config:
     """Return a copy of ``cfg`` with dotted settings replaced, skipping ``None`` values.
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from pathlib import Path
 
@@ -50,7 +51,7 @@ def _write_json(path: Path, data: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        tmp.write_text(json.dumps(data, indent=1))
+        tmp.write_text(json.dumps(data, indent=1, allow_nan=False))
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -70,6 +71,9 @@ def detect_file(cfg, scene_path, out_json, volume: str | None = None, scorer: st
     random scorer. Returns a summary dict.
     """
     scene_path, out_json = Path(scene_path), Path(out_json)
+    for option, path in (("--out", out_json), ("--png", png)):
+        if path is not None and Path(path).is_dir():
+            raise InputError(f"{option} {path}: is a folder; give the name of the file to write")
     name, key = resolve_volume(scene_path, volume)
     tsdf, _, _, grid = read_scene_volume(scene_path, key)
     vol = Volume.from_arrays(tsdf, grid["origin"], grid["voxel_size"], grid["truncation"])
@@ -80,6 +84,9 @@ def detect_file(cfg, scene_path, out_json, volume: str | None = None, scorer: st
         checkpoint = DEFAULT_CHECKPOINT
     detector = GraspDetector(make_scorer(scorer, checkpoint, device, seed), cfg, device)
     result = detector.detect(vol)
+    if not all(math.isfinite(g.score) for g in result.grasps):
+        raise InputError(f"{checkpoint if scorer == 'cpn' else scorer}: the scorer gave non-finite grasp scores "
+                         f"(NaN or inf); nothing written to {out_json}")
     timing = {k: round(v, 3) for k, v in result.timings_ms.items()}
     _write_json(out_json, {
         "grasps": [g.to_dict() for g in result.grasps],

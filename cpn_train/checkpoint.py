@@ -63,9 +63,34 @@ def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> dict:
         raise InputError(f"{path}: not a readable checkpoint ({exc.__class__.__name__})") from None
     if not isinstance(state, dict) or not {"model", "config", "epoch"} <= set(state):
         raise InputError(f"{path}: not a cpn checkpoint (needs 'model', 'config', 'epoch')")
+    model = state["model"]
+    if not isinstance(model, dict) or not all(isinstance(v, torch.Tensor) for v in model.values()):
+        raise InputError(f"{path}: not a cpn checkpoint (its 'model' entry is not a state dict of tensors)")
     if state.get("format_version", CHECKPOINT_FORMAT) != CHECKPOINT_FORMAT:
         raise InputError(f"{path}: checkpoint format_version {state['format_version']} is not {CHECKPOINT_FORMAT}")
     return state
+
+
+def model_config(state: dict, path: Path):
+    """The ModelConfig and TsdfConfig stored in a checkpoint dict; InputError naming the file if they are bad."""
+    try:
+        cfg = config_from_dict({k: state["config"][k] for k in ("model", "tsdf")})
+    except (ConfigError, KeyError, TypeError) as exc:
+        raise InputError(f"{path}: checkpoint has bad settings ({exc})") from None
+    return cfg.model, cfg.tsdf
+
+
+def load_weights(model: torch.nn.Module, state: dict, path: Path) -> None:
+    """Load a checkpoint's weights into ``model``; InputError naming the file and the first bad tensor."""
+    for name, value in state["model"].items():
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise InputError(f"{path}: weights hold non-finite values (NaN or inf) in '{name}'")
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        lines = [line.strip() for line in str(exc).splitlines()[1:] if line.strip()]
+        first = lines[0] if lines else str(exc).strip()
+        raise InputError(f"{path}: weights do not match the stored model settings ({first})") from None
 
 
 def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[CPN, dict]:
@@ -76,17 +101,10 @@ def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[CPN, dic
     (both as plain dicts), ``epoch``, ``metrics`` and ``path``.
     """
     state = load_checkpoint(path, device)
-    try:
-        cfg = config_from_dict({k: state["config"][k] for k in ("model", "tsdf")})
-    except (ConfigError, KeyError, TypeError) as exc:
-        raise InputError(f"{path}: checkpoint has bad settings ({exc})") from None
-    model = CPN(cfg.model)
-    try:
-        model.load_state_dict(state["model"])
-    except RuntimeError as exc:
-        first = str(exc).splitlines()[0]
-        raise InputError(f"{path}: weights do not match the stored model settings ({first})") from None
+    model_cfg, tsdf_cfg = model_config(state, path)
+    model = CPN(model_cfg)
+    load_weights(model, state, path)
     model.to(device).eval()
-    meta = {"model_config": cfg.model, "tsdf_config": cfg.tsdf, "config": state["config"],
+    meta = {"model_config": model_cfg, "tsdf_config": tsdf_cfg, "config": state["config"],
             "epoch": state["epoch"], "metrics": state.get("metrics", {}), "path": str(path)}
     return model, meta

@@ -28,10 +28,10 @@ from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
 from cpn_data.batch import write_text_atomic
-from cpn_data.config import Config, TsdfConfig, config_from_dict
-from cpn_data.errors import ConfigError, CpnError
+from cpn_data.config import Config, TsdfConfig, config_from_dict, settings_diff
+from cpn_data.errors import ConfigError, CpnError, InputError
 from cpn_data.store import read_scene
-from cpn_train.checkpoint import load_checkpoint, save_checkpoint, unwrap
+from cpn_train.checkpoint import load_checkpoint, load_weights, model_config, save_checkpoint, unwrap
 from cpn_train.dataset import SceneVolumes, scene_files, split_scenes
 from cpn_train.metrics import binary_metrics, json_safe, plot_curves
 from cpn_train.model import CPN
@@ -124,12 +124,46 @@ def evaluate(model: CPN, loader: DataLoader, device: torch.device, amp_dtype, po
     return binary_metrics(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), pos_weight)
 
 
-def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str | None = None) -> dict:
+# Settings a resumed run may change: the total epochs, and DataLoader processes (they do not change the result).
+RESUMABLE = ("train.epochs", "train.num_workers")
+
+
+def _resume_state(last_path: Path, cfg: Config) -> dict:
+    """last.pt of a run to continue; InputError if it holds no training state or other settings."""
+    state = load_checkpoint(last_path)
+    if "train_state" not in state:
+        raise InputError(f"{last_path}: holds a model but no training state (a best.pt or a shipped model copied "
+                         f"there?), so --resume cannot continue it; to fine-tune a model, start a new --run "
+                         f"with --init PT")
+    stored = {"model": state["config"]["model"], "train": state["train_state"].get("train_config", {})}
+    diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
+                         ignore=RESUMABLE)
+    if diff:
+        raise ConfigError(f"{last_path}: the run was made with other settings: {'; '.join(diff)}; resume it with "
+                          f"its own settings (RUN/config.json) or start a new --run")
+    return state
+
+
+def _init_state(init: Path, tsdf_cfg: TsdfConfig) -> dict:
+    """A model checkpoint to start from; InputError if its grid spacing is not the training data's."""
+    state = load_checkpoint(init)
+    _, init_tsdf = model_config(state, init)
+    if init_tsdf.voxel_size != tsdf_cfg.voxel_size:
+        raise InputError(f"--init {init}: trained on {init_tsdf.voxel_size} m voxels, the data has "
+                         f"{tsdf_cfg.voxel_size} m")
+    return state
+
+
+def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str | None = None,
+          init: Path | None = None) -> dict:
     """Train the CPN on ``data`` (a folder with scenes/*.h5, or the scenes folder) into ``run``.
 
     Writes RUN/config.json, RUN/checkpoints/{last,best}.pt (best by validation
     average precision), RUN/metrics.jsonl (one line per epoch), RUN/curves.png.
-    ``resume`` continues from RUN/checkpoints/last.pt. Returns a summary dict.
+    ``resume`` continues from RUN/checkpoints/last.pt (with the settings it
+    was made with; only ``RESUMABLE`` may change). ``init``: a model
+    checkpoint whose network (settings and weights) a new run starts from,
+    with a fresh optimizer. Returns a summary dict.
     """
     t_start = time.perf_counter()
     tc = cfg.train
@@ -138,6 +172,9 @@ def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str 
     last_path, best_path, metrics_path = ckpt_dir / "last.pt", ckpt_dir / "best.pt", run / "metrics.jsonl"
     if last_path.exists() and not resume:
         raise CpnError(f"{run}: holds a training run already; pass --resume to continue it or pick another --run")
+    if init is not None and last_path.exists():
+        raise CpnError(f"--init {init}: {run} holds a training run already; --init starts a new run (pick another "
+                       f"--run, or --resume without --init)")
     dev = _device(device)
 
     # data: split by scene; every file is checked here, before any process group exists
@@ -160,8 +197,9 @@ def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str 
     main = rank == 0
     try:
         # model, optimizer, schedule; a resumed run takes all of them from last.pt
-        state = load_checkpoint(last_path) if resume and last_path.exists() else None
-        model_cfg = config_from_dict({"model": state["config"]["model"]}).model if state else cfg.model
+        state = _resume_state(last_path, cfg) if resume and last_path.exists() else None
+        start_from = state or (_init_state(Path(init), tsdf_cfg) if init is not None else None)
+        model_cfg = model_config(start_from, init or last_path)[0] if start_from else cfg.model
         torch.manual_seed(tc.seed)
         model = CPN(model_cfg).to(dev)
         optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
@@ -171,9 +209,10 @@ def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str 
             amp_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
         scaler = torch.amp.GradScaler(dev.type, enabled=amp_dtype == torch.float16)
         start, best, rows = 0, -float("inf"), []
+        if start_from:
+            load_weights(model, start_from, init or last_path)
         if state:
             ts = state["train_state"]
-            model.load_state_dict(state["model"])
             optimizer.load_state_dict(ts["optimizer"])
             scheduler.load_state_dict(ts["scheduler"])
             scaler.load_state_dict(ts["scaler"])

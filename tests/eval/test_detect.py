@@ -83,6 +83,28 @@ def test_cpn_scorer_from_a_checkpoint(scene, tmp_path):
         detect_file(Config(), scene, out, scorer="cpn", checkpoint=_checkpoint(tmp_path / "b.pt", 0.004))
 
 
+def test_bad_checkpoints_and_outputs_give_one_line(scene, tmp_path):
+    pytest.importorskip("cpn_train.checkpoint")
+    out = tmp_path / "g.json"
+    not_weights = tmp_path / "list.pt"
+    torch.save({"model": [1, 2], "config": {}, "epoch": 0}, not_weights)
+    nan = _checkpoint(tmp_path / "nan.pt")
+    state = torch.load(nan, weights_only=True)
+    name = next(k for k, v in state["model"].items() if v.is_floating_point())
+    state["model"][name] = torch.full_like(state["model"][name], float("nan"))
+    torch.save(state, nan)
+    for args, message in ([["--checkpoint", str(not_weights)], "list.pt: not a cpn checkpoint (its 'model' entry "
+                                                                "is not a state dict of tensors)"],
+                          [["--checkpoint", str(nan)], f"nan.pt: weights hold non-finite values (NaN or inf) in "
+                                                       f"'{name}'"]):
+        res = runner.invoke(app, ["detect", str(scene), "--out", str(out), "--scorer", "cpn", "--device", "cpu"]
+                            + args)
+        assert res.exit_code == 2 and message in res.output and "Traceback" not in res.output, res.output
+        assert not out.exists()
+    res = runner.invoke(app, ["detect", str(scene), "--out", str(tmp_path), "--scorer", "random"])
+    assert res.exit_code == 2 and f"--out {tmp_path}: is a folder" in res.output
+
+
 def test_command(scene, tmp_path):
     out = tmp_path / "g.json"
     res = runner.invoke(app, ["detect", str(scene), "--out", str(out), "--scorer", "antipodal", "--volume", "tsdf/2",

@@ -1,4 +1,5 @@
 """cpn_train/train.py and `cpn train`: learning, outputs, exact resume, torchrun, errors."""
+import dataclasses
 import json
 import os
 import subprocess
@@ -12,7 +13,7 @@ from typer.testing import CliRunner
 
 from cli import app
 from cpn_data.config import PROJECT_ROOT, load_config
-from cpn_data.errors import CpnError
+from cpn_data.errors import CpnError, InputError
 from cpn_train.checkpoint import load_checkpoint, load_model
 from cpn_train.dataset import SceneVolumes, scene_files
 from cpn_train.model import CPN
@@ -139,3 +140,44 @@ def test_cli_train_and_its_errors(scenes, tiny_toml, tmp_path):
     assert len(res.output.strip().splitlines()) == 1 and not (tmp_path / "r3").exists()
     res = runner.invoke(app, ["train", "--data", str(scenes), "--run", str(tmp_path / "r4"), "--device", "tpu"])
     assert res.exit_code == 2 and "--device must be cpu or cuda" in res.output
+
+
+def test_resume_refuses_a_model_checkpoint_and_init_fine_tunes_it(scenes, tiny_toml, tmp_path):
+    runner = CliRunner()
+    base = ["--data", str(scenes), "--config", str(tiny_toml), "--device", "cpu", "--epochs", "1"]
+    first = tmp_path / "first"
+    assert runner.invoke(app, ["train", "--run", str(first), *base]).exit_code == 0
+    best = first / "checkpoints" / "best.pt"
+    copied = tmp_path / "copied" / "checkpoints"
+    copied.mkdir(parents=True)
+    (copied / "last.pt").write_bytes(best.read_bytes())
+    res = runner.invoke(app, ["train", "--run", str(copied.parent), "--resume", *base])
+    assert res.exit_code == 2 and "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1
+    assert "last.pt: holds a model but no training state" in res.output and "--init PT" in res.output
+    # --init starts a new run from the model's weights and settings
+    res = runner.invoke(app, ["train", "--run", str(tmp_path / "tuned"), "--init", str(best), *base])
+    assert res.exit_code == 0, res.output
+    tuned = load_checkpoint(tmp_path / "tuned" / "checkpoints" / "last.pt")
+    assert tuned["epoch"] == 1 and tuned["config"]["model"] == load_checkpoint(best)["config"]["model"]
+    res = runner.invoke(app, ["train", "--run", str(first), "--resume", "--init", str(best), *base])
+    assert res.exit_code == 2 and "--init starts a new run" in res.output
+
+
+def test_resume_refuses_other_settings_and_mismatched_weights(scenes, tiny_toml, tmp_path):
+    run = tmp_path / "run"
+    train(tiny_config(epochs=1), scenes, run, device="cpu")
+    other = tmp_path / "other.toml"
+    other.write_text(tiny_toml.read_text().replace("batch_size = 2", "batch_size = 3"))
+    res = CliRunner().invoke(app, ["train", "--data", str(scenes), "--run", str(run), "--resume", "--epochs", "2",
+                                   "--config", str(other), "--device", "cpu"])
+    assert res.exit_code == 2 and "other settings: train.batch_size (2 before, 3 now)" in res.output
+    # stored model settings that do not fit the stored weights: the file and the tensor are named
+    last = run / "checkpoints" / "last.pt"
+    state = torch.load(last, weights_only=True)
+    state["config"]["model"]["mlp"] = [16, 8]
+    torch.save(state, last)
+    cfg = tiny_config(epochs=2)
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, mlp=(16, 8)))
+    with pytest.raises(InputError, match=r"last.pt: weights do not match the stored model settings "
+                                         r"\(size mismatch for mlp\.1\."):
+        train(cfg, scenes, run, resume=True, device="cpu")

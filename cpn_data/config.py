@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import os
 import sys
 import typing
 from dataclasses import dataclass, field
@@ -28,6 +30,9 @@ from cpn_data.errors import ConfigError
 from cpn_data.resources import PROJECT_ROOT, shipped
 
 DEFAULT_CONFIG = shipped("configs/default.toml")
+# Memory a TSDF grid takes per voxel while a scene is made (clean and noisy fusion, TSDF and weight in
+# float32 each, plus the saved copies); a grid that cannot fit in this machine's memory is refused up front.
+BYTES_PER_VOXEL = 32
 
 
 @dataclass(frozen=True)
@@ -74,6 +79,10 @@ class TsdfConfig:
             raise ConfigError(f"tsdf.shape must be three positive integers, got {list(self.shape)}")
         if len(self.origin) != 3:
             raise ConfigError(f"tsdf.origin must have three values, got {list(self.origin)}")
+        need, have = math.prod(self.shape) * BYTES_PER_VOXEL, _physical_memory()
+        if have and need > have:
+            raise ConfigError(f"tsdf.shape {list(self.shape)} is {math.prod(self.shape):.3g} voxels: about "
+                              f"{need / 2**30:.3g} GiB to fuse, more than this machine's {have / 2**30:.3g} GiB")
 
     @property
     def size(self) -> tuple[float, float, float]:
@@ -275,6 +284,14 @@ class Config:
         return json.dumps(self.to_dict(), sort_keys=True)
 
 
+def _physical_memory() -> int:
+    """Bytes of RAM of this machine (0 where the system does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover
+        return 0
+
+
 def _positive(obj, section: str, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
@@ -312,6 +329,8 @@ def _coerce(value, hint, key: str):
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key} must be a finite number, got {value!r}")
         return float(value)
     if hint is str:
         if not isinstance(value, str):

@@ -1,4 +1,6 @@
 """Config loading and validation."""
+import re
+
 import pytest
 
 from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, Config, load_config, override
@@ -61,3 +63,17 @@ def test_a_partial_file_is_the_default_profile_except_its_keys(tmp_path):
     assert cfg.tsdf.shape == (64, 64, 48)
     assert cfg.scene == default.scene and cfg.train == default.train and cfg.labels == default.labels
     assert (cfg.scene.views, cfg.train.batch_size, cfg.train.epochs, cfg.labels.max_pairs) == (6, 4, 10, 1000)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[tsdf]\nvoxel_size = inf\n", "tsdf.voxel_size must be a finite number, got inf"),
+    ("[detect]\nnms_radius = nan\n", "detect.nms_radius must be a finite number, got nan"),
+    ("[tsdf]\nshape = [100000, 100000, 100000]\n", "tsdf.shape [100000, 100000, 100000] is 1e+15 voxels"),
+])
+def test_non_finite_numbers_and_huge_grids_are_refused(tmp_path, text, message):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=re.escape(f"bad.toml: {message}")):
+        load_config(p)
+    with pytest.raises(ConfigError, match="finite"):
+        override(Config(), **{"labels.friction": float("inf")})

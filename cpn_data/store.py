@@ -57,11 +57,27 @@ def _open(path: Path, kind: str):
     except OSError as exc:
         raise InputError(f"{path}: not a readable HDF5 {kind} file ({exc.__class__.__name__})") from None
     try:
+        _check_kind(f, path, kind)
         yield f
     except KeyError as exc:
         raise InputError(f"{path}: corrupt {kind} file, missing {exc}") from None
+    except (OSError, RuntimeError) as exc:  # h5py's errors for damaged data, e.g. a wrong B-tree signature
+        raise InputError(f"{path}: damaged {kind} file ({exc})") from None
     finally:
         f.close()
+
+
+# What each kind of file holds at least, to tell one kind from another.
+_KIND_KEYS = {"labels": ("vertices", "pairs/p1"), "scene": ("tsdf", "tsdf_clean")}
+
+
+def _check_kind(f, path: Path, kind: str) -> None:
+    """InputError if ``f`` is not a ``kind`` file (saying what it is, where that can be told)."""
+    if all(key in f for key in _KIND_KEYS[kind]):
+        return
+    other = [k for k, keys in _KIND_KEYS.items() if k != kind and all(key in f for key in keys)]
+    what = f" (it is a {other[0]} file)" if other else ""
+    raise InputError(f"{path}: not a {kind} file{what}")
 
 
 # ---------------------------------------------------------------- object labels

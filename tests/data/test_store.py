@@ -48,3 +48,17 @@ def test_unreadable_files_name_the_file(tmp_path):
         read_labels(bad)
     with pytest.raises(InputError, match="not found"):
         read_scene(tmp_path / "missing.h5")
+
+
+def test_a_file_of_the_other_kind_or_with_damaged_data_is_named(tmp_path):
+    from tests.train.train_fixtures import damage_dataset, write_scenes
+
+    write_labels(tmp_path / "x.h5", _labels(np.random.default_rng(0)))
+    with pytest.raises(InputError, match=r"x.h5: not a scene file \(it is a labels file\)"):
+        read_scene(tmp_path / "x.h5")
+    scene = write_scenes(tmp_path, 1)[0]
+    with pytest.raises(InputError, match=r"scene_000.h5: not a labels file \(it is a scene file\)"):
+        read_labels(scene)
+    damage_dataset(scene, "tsdf_clean")
+    with pytest.raises(InputError, match=r"scene_000.h5: damaged scene file \(Can't synchronously read data"):
+        read_scene(scene)

@@ -181,3 +181,16 @@ def test_resume_refuses_other_settings_and_mismatched_weights(scenes, tiny_toml,
     with pytest.raises(InputError, match=r"last.pt: weights do not match the stored model settings "
                                          r"\(size mismatch for mlp\.1\."):
         train(cfg, scenes, run, resume=True, device="cpu")
+
+
+def test_a_damaged_scene_is_named(tmp_path, tiny_toml):
+    from tests.train.train_fixtures import damage_dataset
+
+    files = write_scenes(tmp_path / "data", 4)
+    for path in files:  # every volume of every scene: whichever is read first, its file is named
+        damage_dataset(path, "tsdf/2")
+        damage_dataset(path, "tsdf/4")
+    res = CliRunner().invoke(app, ["train", "--data", str(tmp_path / "data"), "--run", str(tmp_path / "run"),
+                                   "--config", str(tiny_toml), "--device", "cpu"])
+    assert res.exit_code == 2 and "Traceback" not in res.output, res.output
+    assert "scene_00" in res.output and ".h5: damaged scene file (Can't synchronously read data" in res.output

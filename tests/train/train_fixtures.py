@@ -113,3 +113,14 @@ TINY_TOML = textwrap.dedent("""
     pairs_per_volume = 32
     val_fraction = 0.25
     """)
+
+
+def damage_dataset(path: Path, name: str) -> None:
+    """Overwrite the first stored chunk of dataset ``name`` in an HDF5 file with junk (a damaged disk block)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        info = f[name].id.get_chunk_info(0)
+    with open(path, "r+b") as fh:
+        fh.seek(info.byte_offset)
+        fh.write(b"\xff" * info.size)

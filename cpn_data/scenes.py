@@ -346,7 +346,8 @@ def make_scenes(cfg, objects, labels_dir, out, num_scenes: int, workers: int = 1
     out_dir = Path(out) / "scenes"
     out_dir.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out_dir / "config.json", cfg.to_json())
-    job = SceneJob(cfg, tuple(have), str(labels_dir), (str(labels_dir), str(Path(out) / "collision")), seed)
+    job = SceneJob(cfg, tuple(have), str(labels_dir.resolve()),  # absolute: show-scene finds it from anywhere
+                   (str(labels_dir), str(Path(out) / "collision")), seed)
     counts = cfg.scene.num_objects
     items = shard_items([Item(k, scene_name(k), f"{cfg.scene.mode}:{counts[k % len(counts)]}")
                          for k in range(num_scenes)], shard)

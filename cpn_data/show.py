@@ -12,6 +12,7 @@
 """
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -27,18 +28,35 @@ PALETTE = [(0.85, 0.37, 0.3), (0.3, 0.6, 0.85), (0.95, 0.75, 0.25), (0.45, 0.75,
            (0.95, 0.55, 0.2), (0.4, 0.8, 0.8), (0.8, 0.8, 0.45)]
 
 
+def _labels_dir(scene_path: Path, sc, given: Path | None) -> Path:
+    """The labels folder for re-rendering: the one given, else the one recorded in the scene file.
+
+    A recorded relative folder (files from before it was stored absolute) is
+    tried from the working folder, then as OUT/labels next to the scene's OUT/scenes.
+    """
+    if given is not None:
+        return Path(given)
+    recorded = Path(sc.stats.get("labels_dir", "labels"))
+    if recorded.is_absolute() or recorded.is_dir():
+        return recorded
+    beside = scene_path.resolve().parent.parent / "labels"
+    return beside if beside.is_dir() else recorded
+
+
 def _rerender(sc, labels_dir: Path):
-    """(rgb (V, H, W, 3), clean depth (V, H, W)) of a scene rebuilt from its labels, or None without labels."""
+    """(rgb (V, H, W, 3), clean depth (V, H, W)) of a scene rebuilt from its labels.
+
+    Raises CpnError saying why when it cannot be rebuilt (no labels folder, a missing or bad labels file).
+    """
     from cpn_data import camera
     from cpn_data.config import config_from_dict
     from cpn_data.scenes import load_object, scene_tray
     from cpn_data.simulation import World
 
-    try:
-        cfg = config_from_dict(sc.config)
-        labels = [load_object(labels_dir, n) for n in sc.names]
-    except CpnError:  # an old config or no labels: no colour images
-        return None
+    if not labels_dir.is_dir():
+        raise CpnError(f"labels folder {labels_dir} not found (pass --labels)")
+    cfg = config_from_dict(sc.config)
+    labels = [load_object(labels_dir, n) for n in sc.names]
     with World() as world:
         world.add_tray(scene_tray(cfg))
         world.add_table()
@@ -50,13 +68,18 @@ def _rerender(sc, labels_dir: Path):
     return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
 
 
-def _views_figure(sc, labels_dir: Path | None, path: Path) -> None:
+def _views_figure(sc, scene_path: Path, labels_dir: Path | None, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     from cpn_data.noise import kinect_noise
 
-    labels_dir = Path(labels_dir) if labels_dir is not None else Path(sc.stats.get("labels_dir", "."))
-    rendered = _rerender(sc, labels_dir)
+    labels_dir = _labels_dir(scene_path, sc, labels_dir)
+    try:
+        rendered = _rerender(sc, labels_dir)
+    except CpnError as exc:
+        rendered = None
+        missing = "the colour column" if sc.depth_clean is not None else "the colour and depth columns"
+        print(f"warning: {scene_path}: {missing} of {path.name} left blank: {exc}", file=sys.stderr)
     if sc.depth_clean is not None:
         clean, noisy, note = sc.depth_clean[:MAX_VIEWS], sc.depth_noisy[:MAX_VIEWS], "stored"
     elif rendered is not None:
@@ -160,7 +183,7 @@ def show_scene(path, out_dir, labels_dir=None) -> list[Path]:
     """Write the PNGs of scene file ``path`` into ``out_dir``; returns their paths.
 
     labels_dir: where the objects' labels are (for the colour images); default:
-    the folder recorded in the scene file.
+    the folder recorded in the scene file. What cannot be drawn is said on stderr.
     """
     import matplotlib
 
@@ -170,7 +193,7 @@ def show_scene(path, out_dir, labels_dir=None) -> list[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     outs = [out_dir / f"{path.stem}_{kind}.png" for kind in ("views", "tsdf", "pairs")]
-    _views_figure(sc, labels_dir, outs[0])
+    _views_figure(sc, path, labels_dir, outs[0])
     _tsdf_figure(sc, outs[1])
     _pairs_figure(sc, outs[2])
     return outs

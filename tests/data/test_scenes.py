@@ -250,3 +250,30 @@ def test_a_scene_that_blows_up_is_retried_with_a_new_seed(cfg, labels_dir, tmp_p
     record = json.loads((tmp_path / "scenes" / "summary.json").read_text())["items"]["scene_000000"]
     assert record["attempts"] == 2 and record["retries"][0].startswith("attempt 0: simulation blew up (a body at")
     assert store.read_scene(tmp_path / "scenes" / "scene_000000.h5").stats["attempts"] == 2
+
+
+def test_show_scene_finds_the_labels_from_another_folder_and_says_what_it_cannot_draw(
+        cfg, labels_dir, tmp_path, monkeypatch):
+    from cli import app
+
+    runner = CliRunner()
+    monkeypatch.chdir(labels_dir.parent)  # a relative --labels, as a user types it
+    res = runner.invoke(app, ["make-scenes", "--objects", "primitives", "--labels", labels_dir.name, "--out",
+                              str(tmp_path / "data"), "--num-scenes", "1", "--num-objects", "3", "--views", "2"])
+    assert res.exit_code == 0, res.output
+    scene = tmp_path / "data" / "scenes" / "scene_000000.h5"
+    assert store.read_scene(scene).stats["labels_dir"] == str(labels_dir.resolve())
+    monkeypatch.chdir(tmp_path)
+    res = runner.invoke(app, ["show-scene", str(scene), "--out", "png"])
+    assert res.exit_code == 0 and "warning" not in res.stderr, res.output
+    res = runner.invoke(app, ["show-scene", str(scene), "--out", "png", "--labels", "nowhere"])
+    assert res.exit_code == 0 and "labels folder nowhere not found" in res.stderr
+    assert "the colour and depth columns of scene_000000_views.png left blank" in res.stderr
+    bad = tmp_path / "bad_labels"
+    bad.mkdir()
+    for path in labels_dir.glob("*.h5"):
+        (bad / path.name).write_bytes(path.read_bytes())
+    name = store.read_scene(scene).names[0]
+    (bad / f"{name}.h5").write_bytes(b"not hdf5")
+    res = runner.invoke(app, ["show-scene", str(scene), "--out", "png", "--labels", str(bad)])
+    assert res.exit_code == 0 and f"{name}.h5: not a readable HDF5 labels file" in res.stderr

@@ -187,7 +187,7 @@ def test_a_damaged_scene_is_named(tmp_path, tiny_toml):
     from tests.train.train_fixtures import damage_dataset
 
     files = write_scenes(tmp_path / "data", 4)
-    for path in files:  # every volume of every scene: whichever is read first, its file is named
+    for path in files[1:]:  # all but the first scene, which gives the grid: the damage shows while training
         damage_dataset(path, "tsdf/2")
         damage_dataset(path, "tsdf/4")
     res = CliRunner().invoke(app, ["train", "--data", str(tmp_path / "data"), "--run", str(tmp_path / "run"),

@@ -35,8 +35,13 @@ def _config(path: Optional[Path], **settings) -> Config:
     return override(load_config(path), **settings)
 
 
-def _print_summary(summary: dict) -> None:
+def _print_summary(summary: dict, made: Optional[str] = None) -> None:
+    """The summary JSON on stdout; exit 1 when a batch made nothing because every item failed."""
     typer.echo(json.dumps(summary, indent=1))
+    if made is not None and summary["failed"] and not summary[made] and not summary["skipped"]:
+        typer.echo(f"error: all {len(summary['failed'])} item(s) failed, nothing was made (the reasons are in the "
+                   f"summary above and in {summary['out']}/summary.json)", err=True)
+        raise typer.Exit(1)
 
 
 @app.command("objects")
@@ -68,6 +73,8 @@ def label_meshes_cmd(
     scale: Annotated[Optional[float], typer.Option(help="Extra scale for meshes from a folder.")] = None,
     max_pairs: Annotated[Optional[int], typer.Option(help="Pairs sampled per object.")] = None,
     png: Annotated[Optional[bool], typer.Option("--png/--no-png", help="Write a PNG per object.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo finished items made with other settings "
+                                            "(without it they are an error naming the settings).")] = False,
 ):
     """Repair, subdivide and label object meshes with antipodal contact pairs."""
     from cpn_data.batch import parse_shard
@@ -76,10 +83,10 @@ def label_meshes_cmd(
     try:
         cfg = _config(config, **{"objects.scale": scale, "labels.max_pairs": max_pairs, "labels.png": png})
         summary = label_meshes(cfg, objects, out, workers=workers, shard=parse_shard(shard), seed=seed,
-                               limit=limit)
+                               limit=limit, overwrite=overwrite)
     except (CpnError, OSError) as exc:
         _fail(exc)
-    _print_summary(summary)
+    _print_summary(summary, made="labelled")
 
 
 @app.command("train")
@@ -162,6 +169,8 @@ def make_scenes_cmd(
     seed: SeedOpt = 0,
     save_depth: Annotated[Optional[bool], typer.Option("--save-depth/--no-save-depth",
                                                        help="Store the clean and noisy depth images.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo finished items made with other settings "
+                                            "(without it they are an error naming the settings).")] = False,
 ):
     """Simulate clutter scenes, fuse noisy TSDF volumes and label contact pairs in them."""
     from cpn_data.batch import parse_shard
@@ -171,10 +180,10 @@ def make_scenes_cmd(
         cfg = _config(config, **{"scene.num_objects": _counts(num_objects), "scene.mode": mode,
                                  "scene.views": views, "scene.save_depth": save_depth})
         summary = make_scenes(cfg, objects, labels, out, num_scenes, workers=workers, shard=parse_shard(shard),
-                              seed=seed)
+                              seed=seed, overwrite=overwrite)
     except (CpnError, OSError) as exc:
         _fail(exc)
-    _print_summary(summary)
+    _print_summary(summary, made="made")
 
 
 @app.command("show-scene")

@@ -78,9 +78,31 @@ def _init_worker():
         pass
 
 
+def stale_items(items: Sequence[Item], out_dir: Path, suffix: str, differs: Callable[[Path], list[str]],
+                overwrite: bool = False) -> set[str]:
+    """Names of the finished items that were made with other settings, to be redone.
+
+    differs(path) gives the differing settings of a finished output (empty:
+    same settings). Without ``overwrite`` any such item is an InputError
+    naming the keys and the file, so a run never mixes items of two settings.
+    """
+    stale = {}
+    for it in items:
+        path = Path(out_dir) / f"{it.name}{suffix}"
+        if path.exists():
+            keys = differs(path)
+            if keys:
+                stale[it.name] = (path, keys)
+    if stale and not overwrite:
+        path, keys = next(iter(stale.values()))
+        raise InputError(f"{path}: made with other settings: {'; '.join(keys)} ({len(stale)} finished item(s) "
+                         f"differ); pass --overwrite to redo them, or keep their settings or pick another --out")
+    return set(stale)
+
+
 def run_batch(items: Sequence[Item], fn: Callable[[Item], dict], out_dir: Path, suffix: str,
-              workers: int = 1, desc: str = "items") -> list[dict]:
-    """Run ``fn`` on every item whose ``out_dir/<name><suffix>`` does not exist yet.
+              workers: int = 1, desc: str = "items", redo: set[str] = frozenset()) -> list[dict]:
+    """Run ``fn`` on every item whose ``out_dir/<name><suffix>`` does not exist yet (or is in ``redo``).
 
     fn must be picklable (a module-level function or functools.partial) and
     write its own output atomically. Returns this run's records (finished,
@@ -90,7 +112,7 @@ def run_batch(items: Sequence[Item], fn: Callable[[Item], dict], out_dir: Path, 
     out_dir.mkdir(parents=True, exist_ok=True)
     todo, records = [], []
     for it in items:
-        if (out_dir / f"{it.name}{suffix}").exists():
+        if (out_dir / f"{it.name}{suffix}").exists() and it.name not in redo:
             records.append({"name": it.name, "source": it.source, "status": "skipped",
                             "reason": "already done"})
         else:

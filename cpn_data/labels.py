@@ -15,10 +15,15 @@ import numpy as np
 
 from cpn_data import gripper
 from cpn_data.antipodal import label_pairs
-from cpn_data.batch import Item, run_batch, shard_items, write_text_atomic
+from cpn_data.batch import Item, run_batch, shard_items, stale_items, write_text_atomic
+from cpn_data.config import settings_diff
+from cpn_data.errors import InputError
 from cpn_data.mesh import check_mesh, repair, subdivide
 from cpn_data.objects import ObjectSpec, load_object_mesh, resolve_objects
-from cpn_data.store import ObjectLabels, write_labels
+from cpn_data.store import ObjectLabels, read_settings, write_labels
+
+# Settings that do not change an object's labels (a finished object is not redone for them).
+COSMETIC = ("labels.png",)
 
 
 def label_object(spec: ObjectSpec, cfg, rng: np.random.Generator) -> ObjectLabels:
@@ -40,8 +45,19 @@ def label_object(spec: ObjectSpec, cfg, rng: np.random.Generator) -> ObjectLabel
         p1=pairs["p1"], p2=pairs["p2"], n1=pairs["n1"], n2=pairs["n2"], label=pairs["label"],
         quality=pairs["quality"], free_angles=free.sum(axis=1).astype(np.uint8),
         free_mask=np.packbits(free, axis=1),
-        config={"objects": dataclasses.asdict(cfg.objects), "labels": dataclasses.asdict(cfg.labels)},
-        stats=stats)
+        config=label_settings(cfg), stats=stats)
+
+
+def label_settings(cfg) -> dict:
+    """The settings an object's labels are made with (stored in its file)."""
+    return {"objects": dataclasses.asdict(cfg.objects), "labels": dataclasses.asdict(cfg.labels)}
+
+
+def _labels_differ(path: Path, current: dict) -> list[str]:
+    try:
+        return settings_diff(read_settings(path, "labels"), current, ignore=COSMETIC)
+    except InputError as exc:
+        return [f"unreadable ({exc})"]
 
 
 def _label_item(item: Item, specs: dict, cfg, out_dir: Path, seed: int) -> dict:
@@ -56,22 +72,26 @@ def _label_item(item: Item, specs: dict, cfg, out_dir: Path, seed: int) -> dict:
 
 
 def label_meshes(cfg, objects: str, out: Path, workers: int = 1, shard: tuple[int, int] = (0, 1),
-                 seed: int = 0, limit: int | None = None) -> dict:
+                 seed: int = 0, limit: int | None = None, overwrite: bool = False) -> dict:
     """Label the objects of ``objects`` (set name or folder) into ``out/labels``.
 
-    Returns the run's summary (counts, pairs, throughput); per-object records
-    and failures are merged into ``out/labels/summary.json``.
+    An object labelled before with other settings is an InputError naming
+    them, or is labelled again with ``overwrite``. Returns the run's summary
+    (counts, pairs, throughput); per-object records and failures are merged
+    into ``out/labels/summary.json``.
     """
     specs = resolve_objects(cfg, objects)
     if limit is not None:
         specs = specs[:limit]
     out_dir = Path(out) / "labels"
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out_dir / "config.json", cfg.to_json())
     items = shard_items([Item(k, s.name, s.source) for k, s in enumerate(specs)], shard)
+    redo = stale_items(items, out_dir, ".h5", functools.partial(_labels_differ, current=label_settings(cfg)),
+                       overwrite)
+    write_text_atomic(out_dir / "config.json", cfg.to_json())
     fn = functools.partial(_label_item, specs={s.name: s for s in specs}, cfg=cfg, out_dir=out_dir, seed=seed)
     start = time.perf_counter()
-    records = run_batch(items, fn, out_dir, ".h5", workers=workers, desc="label-meshes")
+    records = run_batch(items, fn, out_dir, ".h5", workers=workers, desc="label-meshes", redo=redo)
     elapsed = time.perf_counter() - start
     done = [r for r in records if r["status"] == "ok"]
     pairs = sum(r.get("pairs", 0) for r in done)

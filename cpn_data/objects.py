@@ -104,6 +104,33 @@ def urdf_mesh(path: Path) -> tuple[Path, np.ndarray]:
     raise InputError(f"{path}: URDF names no collision or visual mesh")
 
 
+def _check_format(path: Path) -> None:
+    """InputError if the file's bytes cannot be a mesh of its suffix (before trimesh guesses at them).
+
+    A binary STL is an 80-byte header, a uint32 triangle count and 50 bytes per
+    triangle; an ASCII STL and an OBJ are text; a PLY starts with ``ply``.
+    """
+    data = path.read_bytes()
+    suffix = path.suffix.lower()
+    if suffix == ".stl":
+        binary = len(data) >= 84 and len(data) == 84 + 50 * int.from_bytes(data[80:84], "little")
+        if not binary and not (data.lstrip().startswith(b"solid") and _is_text(data)):
+            raise InputError(f"{path}: not an STL mesh (neither a binary STL, whose size matches its triangle "
+                             f"count, nor ASCII text starting with 'solid')")
+    elif suffix == ".obj" and not _is_text(data):
+        raise InputError(f"{path}: not an OBJ mesh (not text)")
+    elif suffix == ".ply" and not data.startswith(b"ply"):
+        raise InputError(f"{path}: not a PLY mesh (does not start with 'ply')")
+
+
+def _is_text(data: bytes) -> bool:
+    try:
+        data.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    return b"\x00" not in data
+
+
 def load_object_mesh(spec: ObjectSpec):
     """Load an object as a trimesh in metres with ``spec.scale`` applied (not yet repaired).
 
@@ -124,6 +151,7 @@ def load_object_mesh(spec: ObjectSpec):
         raise InputError(f"{path}: mesh file not found")
     if path.stat().st_size == 0:
         raise InputError(f"{path}: empty mesh file")
+    _check_format(path)
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:  # trimesh raises many kinds for a bad file

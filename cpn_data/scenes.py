@@ -35,14 +35,14 @@ import trimesh
 from tqdm import tqdm
 
 from cpn_data import camera, noise
-from cpn_data.batch import Item, read_summary, run_batch, shard_items, write_text_atomic
+from cpn_data.batch import Item, read_summary, run_batch, shard_items, stale_items, write_text_atomic
 from cpn_data.collision import collision_file
-from cpn_data.config import Config
+from cpn_data.config import Config, settings_diff
 from cpn_data.errors import CpnError, InputError
 from cpn_data.grid import Grid
 from cpn_data.scene_labels import SceneObject, label_scene
 from cpn_data.simulation import ObjectShape, Tray, World, drop_objects, place_packed
-from cpn_data.store import SceneData, read_labels, write_scene
+from cpn_data.store import SceneData, read_labels, read_settings, write_scene
 from cpn_data.tsdf import TSDFVolume
 
 SCENE_SUFFIX = ".h5"
@@ -320,13 +320,25 @@ def _note_summary(path: Path, **keys) -> None:
         write_text_atomic(path, json.dumps(summary, indent=1, sort_keys=True))
 
 
+def _scene_differs(path: Path, cfg) -> list[str]:
+    """Differing tsdf and scene settings of a finished scene file (the sections that make it)."""
+    keys = ("tsdf", "scene")
+    try:
+        stored = read_settings(path, "scene")
+    except InputError as exc:
+        return [f"unreadable ({exc})"]
+    return settings_diff({k: stored.get(k, {}) for k in keys}, {k: cfg.to_dict()[k] for k in keys})
+
+
 def make_scenes(cfg, objects, labels_dir, out, num_scenes: int, workers: int = 1, shard: tuple[int, int] = (0, 1),
-                seed: int = 0) -> dict:
+                seed: int = 0, overwrite: bool = False) -> dict:
     """Make scenes 0..num_scenes-1 (this shard's) into ``out/scenes``.
 
     objects: a set name or folder (as ``--objects``) or a list of object names;
     labels_dir: the folder with ``<object>.h5`` labels. Objects without labels are
-    left out (listed in the summary); none with labels is an InputError.
+    left out (listed in the summary); none with labels is an InputError. A
+    finished scene made with other tsdf or scene settings is an InputError
+    naming them, or is made again with ``overwrite``.
     Returns the run's summary; per-scene records go to ``out/scenes/summary.json``.
     """
     if num_scenes < 1:
@@ -345,15 +357,16 @@ def make_scenes(cfg, objects, labels_dir, out, num_scenes: int, workers: int = 1
                    f"({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''}): left out of the scenes")
     out_dir = Path(out) / "scenes"
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out_dir / "config.json", cfg.to_json())
-    job = SceneJob(cfg, tuple(have), str(labels_dir.resolve()),  # absolute: show-scene finds it from anywhere
-                   (str(labels_dir), str(Path(out) / "collision")), seed)
     counts = cfg.scene.num_objects
     items = shard_items([Item(k, scene_name(k), f"{cfg.scene.mode}:{counts[k % len(counts)]}")
                          for k in range(num_scenes)], shard)
+    redo = stale_items(items, out_dir, SCENE_SUFFIX, functools.partial(_scene_differs, cfg=cfg), overwrite)
+    write_text_atomic(out_dir / "config.json", cfg.to_json())
+    job = SceneJob(cfg, tuple(have), str(labels_dir.resolve()),  # absolute: show-scene finds it from anywhere
+                   (str(labels_dir), str(Path(out) / "collision")), seed)
     fn = functools.partial(_scene_item, job=job, out_dir=out_dir)
     start = time.perf_counter()
-    records = run_batch(items, fn, out_dir, SCENE_SUFFIX, workers=workers, desc="make-scenes")
+    records = run_batch(items, fn, out_dir, SCENE_SUFFIX, workers=workers, desc="make-scenes", redo=redo)
     elapsed = time.perf_counter() - start
     _note_summary(out_dir / "summary.json", missing_labels=missing)
     done = [r for r in records if r["status"] == "ok"]

@@ -80,6 +80,12 @@ def _check_kind(f, path: Path, kind: str) -> None:
     raise InputError(f"{path}: not a {kind} file{what}")
 
 
+def read_settings(path: Path, kind: str) -> dict:
+    """The settings stored with a labels or scene file (its ``config`` attribute); InputError if unreadable."""
+    with _open(path, kind) as f:
+        return json.loads(f.attrs.get("config", "{}"))
+
+
 # ---------------------------------------------------------------- object labels
 
 @dataclass

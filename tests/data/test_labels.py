@@ -144,3 +144,39 @@ def test_damaged_summary_is_kept_aside(tmp_path):
     assert summary["labelled"] == 1
     assert (labels / "summary.json.bad").read_text() == "{not json"
     assert json.loads((labels / "summary.json").read_text())["counts"]["ok"] == 1
+
+
+def test_a_rerun_with_other_settings_is_refused_or_redone_with_overwrite(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    runner = CliRunner()
+    args = ["label-meshes", "--objects", "primitives", "--out", str(tmp_path), "--limit", "2", "--no-png"]
+    assert runner.invoke(app, args + ["--max-pairs", "60"]).exit_code == 0
+    assert runner.invoke(app, args + ["--max-pairs", "60", "--png"]).exit_code == 0  # pictures change no label
+    res = runner.invoke(app, args + ["--max-pairs", "40"])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert "made with other settings: labels.max_pairs (60 before, 40 now) (2 finished item(s) differ)" in res.output
+    assert "--overwrite" in res.output
+    assert json.loads((tmp_path / "labels" / "config.json").read_text())["labels"]["max_pairs"] == 60
+    res = runner.invoke(app, args + ["--max-pairs", "40", "--overwrite"])
+    assert res.exit_code == 0 and json.loads(res.stdout[res.stdout.index("{"):])["labelled"] == 2
+    assert all(read_labels(p).config["labels"]["max_pairs"] == 40 for p in (tmp_path / "labels").glob("*.h5"))
+
+
+def test_a_batch_where_every_item_fails_exits_non_zero(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    src = tmp_path / "meshes"
+    src.mkdir()
+    (src / "junk.stl").write_bytes(np.random.default_rng(0).bytes(3000))
+    (src / "noise.obj").write_bytes(b"\xff\xfe\x00" * 100)
+    res = CliRunner().invoke(app, ["label-meshes", "--objects", str(src), "--out", str(tmp_path / "out")])
+    assert res.exit_code == 1
+    assert "error: all 2 item(s) failed, nothing was made" in res.stderr
+    failed = json.loads(res.stdout[res.stdout.index("{"):])["failed"]
+    assert "junk.stl: not an STL mesh (neither a binary STL" in failed["junk"]
+    assert "noise.obj: not an OBJ mesh (not text)" in failed["noise"]

@@ -277,3 +277,15 @@ def test_show_scene_finds_the_labels_from_another_folder_and_says_what_it_cannot
     (bad / f"{name}.h5").write_bytes(b"not hdf5")
     res = runner.invoke(app, ["show-scene", str(scene), "--out", "png", "--labels", str(bad)])
     assert res.exit_code == 0 and f"{name}.h5: not a readable HDF5 labels file" in res.stderr
+
+
+def test_a_rerun_with_other_scene_settings_is_refused(cfg, labels_dir, reference, tmp_path):
+    import shutil
+
+    out = tmp_path / "again"
+    shutil.copytree(reference[0], out / "scenes")
+    other = override(cfg, **{"scene.mismatch_ratio": 2.0})
+    with pytest.raises(InputError, match=r"scene_000000.h5: made with other settings: scene.mismatch_ratio "
+                                         r"\(1.0 before, 2.0 now\) \(2 finished item\(s\) differ\); pass --overwrite"):
+        make_scenes(other, NAMES, labels_dir, out, 2, seed=SEED)
+    assert make_scenes(cfg, NAMES, labels_dir, out, 2, seed=SEED)["skipped"] == 2

@@ -12,7 +12,7 @@ from typing import Annotated, Optional
 import typer
 
 from cpn_data.config import Config, load_config, override
-from cpn_data.errors import CpnError
+from cpn_data.errors import CpnError, InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Contact-Point Network: grasp labels, scenes, training, detection, evaluation.")
@@ -29,6 +29,13 @@ def _fail(exc: Exception) -> None:
     """One line on stderr and exit 2: a user's mistake (CpnError) or a file-system one (OSError)."""
     typer.echo(f"error: {exc}", err=True)
     raise typer.Exit(2)
+
+
+def _folder(path: Path, option: str) -> Path:
+    """An output folder option: InputError if it names an existing file."""
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{option} {path}: is a file; give a folder to write into")
+    return path
 
 
 def _config(path: Optional[Path], **settings) -> Config:
@@ -82,7 +89,7 @@ def label_meshes_cmd(
 
     try:
         cfg = _config(config, **{"objects.scale": scale, "labels.max_pairs": max_pairs, "labels.png": png})
-        summary = label_meshes(cfg, objects, out, workers=workers, shard=parse_shard(shard), seed=seed,
+        summary = label_meshes(cfg, objects, _folder(out, "--out"), workers=workers, shard=parse_shard(shard), seed=seed,
                                limit=limit, overwrite=overwrite)
     except (CpnError, OSError) as exc:
         _fail(exc)
@@ -110,7 +117,7 @@ def train_cmd(
     try:
         cfg = _config(config, **{"train.epochs": epochs, "train.seed": seed, "train.batch_size": batch_size,
                                  "train.num_workers": workers})
-        summary = train(cfg, data, run, resume=resume, device=device, init=init)
+        summary = train(cfg, data, _folder(run, "--run"), resume=resume, device=device, init=init)
     except (CpnError, OSError) as exc:
         _fail(exc)
     if summary["rank"] == 0:
@@ -179,7 +186,7 @@ def make_scenes_cmd(
     try:
         cfg = _config(config, **{"scene.num_objects": _counts(num_objects), "scene.mode": mode,
                                  "scene.views": views, "scene.save_depth": save_depth})
-        summary = make_scenes(cfg, objects, labels, out, num_scenes, workers=workers, shard=parse_shard(shard),
+        summary = make_scenes(cfg, objects, labels, _folder(out, "--out"), num_scenes, workers=workers, shard=parse_shard(shard),
                               seed=seed, overwrite=overwrite)
     except (CpnError, OSError) as exc:
         _fail(exc)
@@ -197,7 +204,7 @@ def show_scene_cmd(
     from cpn_data.show import show_scene
 
     try:
-        for path in show_scene(file, out, labels):
+        for path in show_scene(file, _folder(out, "--out"), labels):
             typer.echo(str(path))
     except (CpnError, OSError) as exc:
         _fail(exc)

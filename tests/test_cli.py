@@ -39,3 +39,25 @@ def test_file_system_mistakes_give_one_line(tmp_path):
     a_file.write_text("x")
     res = runner.invoke(app, ["label-meshes", "--objects", "primitives", "--out", str(a_file / "sub"), "--limit", "1"])
     assert res.exit_code == 2 and "error:" in res.output and "Traceback" not in res.output
+
+
+def test_an_output_folder_that_is_a_file_is_named(tmp_path):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    for args, option in ([["label-meshes", "--objects", "primitives", "--limit", "1", "--out"], "--out"],
+                         [["make-scenes", "--objects", "primitives", "--labels", str(tmp_path), "--num-scenes", "1",
+                           "--out"], "--out"],
+                         [["show-scene", str(a_file), "--out"], "--out"],
+                         [["train", "--data", str(tmp_path), "--run"], "--run"]):
+        res = runner.invoke(app, args + [str(a_file)])
+        assert res.exit_code == 2 and f"error: {option} {a_file}: is a file; give a folder" in res.output, res.output
+
+
+def test_non_finite_and_huge_config_values_give_one_line(tmp_path):
+    bad = tmp_path / "c.toml"
+    for text, message in (("[tsdf]\nvoxel_size = inf\n", "tsdf.voxel_size must be a finite number, got inf"),
+                          ("[tsdf]\nshape = [100000, 100000, 100000]\n", "GiB to fuse, more than this machine")):
+        bad.write_text(text)
+        res = runner.invoke(app, ["label-meshes", "--objects", "primitives", "--out", str(tmp_path), "--config",
+                                  str(bad)])
+        assert res.exit_code == 2 and f"{bad}: " in res.output and message in res.output, res.output

@@ -62,3 +62,17 @@ def test_a_file_of_the_other_kind_or_with_damaged_data_is_named(tmp_path):
     damage_dataset(scene, "tsdf_clean")
     with pytest.raises(InputError, match=r"scene_000.h5: damaged scene file \(Can't synchronously read data"):
         read_scene(scene)
+
+
+def test_commands_given_a_labels_file_for_a_scene_say_so(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    write_labels(tmp_path / "x.h5", _labels(np.random.default_rng(0)))
+    runner = CliRunner()
+    for args in (["detect", str(tmp_path / "x.h5"), "--out", str(tmp_path / "g.json"), "--scorer", "random"],
+                 ["show-scene", str(tmp_path / "x.h5"), "--out", str(tmp_path / "png")]):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2 and "Traceback" not in res.output
+        assert f"error: {tmp_path / 'x.h5'}: not a scene file (it is a labels file)" in res.output, res.output

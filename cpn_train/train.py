@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import random
 import time
@@ -148,7 +149,7 @@ def _init_state(init: Path, tsdf_cfg: TsdfConfig) -> dict:
     """A model checkpoint to start from; InputError if its grid spacing is not the training data's."""
     state = load_checkpoint(init)
     _, init_tsdf = model_config(state, init)
-    if init_tsdf.voxel_size != tsdf_cfg.voxel_size:
+    if not math.isclose(init_tsdf.voxel_size, tsdf_cfg.voxel_size, rel_tol=1e-6):
         raise InputError(f"--init {init}: trained on {init_tsdf.voxel_size} m voxels, the data has "
                          f"{tsdf_cfg.voxel_size} m")
     return state

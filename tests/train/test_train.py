@@ -12,9 +12,9 @@ import torch.nn.functional as F
 from typer.testing import CliRunner
 
 from cli import app
-from cpn_data.config import PROJECT_ROOT, load_config
+from cpn_data.config import PROJECT_ROOT, TsdfConfig, load_config
 from cpn_data.errors import CpnError, InputError
-from cpn_train.checkpoint import load_checkpoint, load_model
+from cpn_train.checkpoint import load_checkpoint, load_model, save_checkpoint
 from cpn_train.dataset import SceneVolumes, scene_files
 from cpn_train.model import CPN
 from cpn_train.train import train
@@ -161,6 +161,10 @@ def test_resume_refuses_a_model_checkpoint_and_init_fine_tunes_it(scenes, tiny_t
     assert tuned["epoch"] == 1 and tuned["config"]["model"] == load_checkpoint(best)["config"]["model"]
     res = runner.invoke(app, ["train", "--run", str(first), "--resume", "--init", str(best), *base])
     assert res.exit_code == 2 and "--init starts a new run" in res.output
+    coarse = tmp_path / "coarse.pt"
+    save_checkpoint(coarse, CPN(TINY_MODEL), TsdfConfig(voxel_size=0.004), 1, {})
+    res = runner.invoke(app, ["train", "--run", str(tmp_path / "r5"), "--init", str(coarse), *base])
+    assert res.exit_code == 2 and f"--init {coarse}: trained on 0.004 m voxels, the data has 0.003 m" in res.output
 
 
 def test_resume_refuses_other_settings_and_mismatched_weights(scenes, tiny_toml, tmp_path):

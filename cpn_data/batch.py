@@ -14,6 +14,7 @@ import fcntl
 import json
 import multiprocessing as mp
 import os
+import sys
 import time
 import traceback
 from dataclasses import dataclass
@@ -138,7 +139,7 @@ def run_batch(items: Sequence[Item], fn: Callable[[Item], dict], out_dir: Path, 
 def _update_bar(bar, record: dict) -> None:
     bar.update(1)
     if record["status"] == "failed":
-        tqdm.write(f"  {record['name']}: {record['reason']}")
+        tqdm.write(f"  {record['name']}: {record['reason']}", file=sys.stderr)
 
 
 def write_text_atomic(path: Path, text: str) -> None:
@@ -162,7 +163,7 @@ def read_summary(path: Path) -> dict:
         pass
     bad = path.with_name(path.name + ".bad")
     os.replace(path, bad)
-    tqdm.write(f"warning: {path} was damaged; kept as {bad.name}, starting a new summary")
+    tqdm.write(f"warning: {path} was damaged; kept as {bad.name}, starting a new summary", file=sys.stderr)
     return {"items": {}}
 
 

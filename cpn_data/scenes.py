@@ -26,6 +26,7 @@ import fcntl
 import functools
 import json
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -354,7 +355,8 @@ def make_scenes(cfg, objects, labels_dir, out, num_scenes: int, workers: int = 1
                          f"(run cpn label-meshes first)")
     if missing:
         tqdm.write(f"warning: no labels in {labels_dir} for {len(missing)} of {len(names)} objects "
-                   f"({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''}): left out of the scenes")
+                   f"({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''}): left out of the scenes",
+                   file=sys.stderr)
     out_dir = Path(out) / "scenes"
     out_dir.mkdir(parents=True, exist_ok=True)
     counts = cfg.scene.num_objects

@@ -16,6 +16,7 @@ import json
 import math
 import os
 import random
+import sys
 import time
 from pathlib import Path
 
@@ -236,7 +237,8 @@ def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str 
                 indent=1))
             write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in rows))
             if not val_files:
-                tqdm.write(f"note: {len(files)} scene(s), none held out: validating on the training scenes")
+                tqdm.write(f"note: {len(files)} scene(s), none held out: validating on the training scenes",
+                           file=sys.stderr)
         metrics = rows[-1] if rows else {}
 
         for epoch in range(start, tc.epochs):
@@ -292,7 +294,8 @@ def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str 
                     f.write(json.dumps(metrics) + "\n")
                 plot_curves(rows, run / "curves.png")
                 tqdm.write(f"epoch {epoch + 1}/{tc.epochs}: train loss {metrics['train_loss']:.4f}, "
-                           f"val loss {val['loss']:.4f}, acc {val['accuracy']:.3f}, AP {val['ap']:.3f}")
+                           f"val loss {val['loss']:.4f}, acc {val['accuracy']:.3f}, AP {val['ap']:.3f}",
+                           file=sys.stderr)
 
         if dist.is_initialized():
             dist.barrier()

@@ -177,6 +177,7 @@ def test_a_batch_where_every_item_fails_exits_non_zero(tmp_path):
     res = CliRunner().invoke(app, ["label-meshes", "--objects", str(src), "--out", str(tmp_path / "out")])
     assert res.exit_code == 1
     assert "error: all 2 item(s) failed, nothing was made" in res.stderr
-    failed = json.loads(res.stdout[res.stdout.index("{"):])["failed"]
+    failed = json.loads(res.stdout)["failed"]  # stdout is the summary alone; per-item failures go to stderr
+    assert "junk: " in res.stderr
     assert "junk.stl: not an STL mesh (neither a binary STL" in failed["junk"]
     assert "noise.obj: not an OBJ mesh (not text)" in failed["noise"]

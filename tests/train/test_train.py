@@ -122,7 +122,7 @@ def test_cli_train_and_its_errors(scenes, tiny_toml, tmp_path):
     res = runner.invoke(app, ["train", "--data", str(scenes / "scenes"), "--run", str(tmp_path / "run"),
                               "--epochs", "1", "--config", str(tiny_toml), "--device", "cpu"])
     assert res.exit_code == 0, res.output
-    summary = json.loads(res.stdout[res.stdout.index("\n{") + 1:])
+    summary = json.loads(res.stdout)  # the summary alone: epoch lines go to stderr
     assert summary["epochs"] == 1 and (tmp_path / "run" / "checkpoints" / "best.pt").exists()
     # a second start without --resume, a folder without scenes, a corrupt scene, a bad device
     res = runner.invoke(app, ["train", "--data", str(scenes), "--run", str(tmp_path / "run"), "--config",

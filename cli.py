@@ -12,7 +12,7 @@ from typing import Annotated, Optional
 import typer
 
 from cpn_data.config import Config, load_config, override
-from cpn_data.errors import CpnError
+from cpn_data.errors import CpnError, InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Contact-Point Network: grasp labels, scenes, training, detection, evaluation.")
@@ -31,12 +31,24 @@ def _fail(exc: Exception) -> None:
     raise typer.Exit(2)
 
 
+def _folder(path: Path, option: str) -> Path:
+    """An output folder option: InputError if it names an existing file."""
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{option} {path}: is a file; give a folder to write into")
+    return path
+
+
 def _config(path: Optional[Path], **settings) -> Config:
     return override(load_config(path), **settings)
 
 
-def _print_summary(summary: dict) -> None:
+def _print_summary(summary: dict, made: Optional[str] = None) -> None:
+    """The summary JSON on stdout; exit 1 when a batch made nothing because every item failed."""
     typer.echo(json.dumps(summary, indent=1))
+    if made is not None and summary["failed"] and not summary[made] and not summary["skipped"]:
+        typer.echo(f"error: all {len(summary['failed'])} item(s) failed, nothing was made (the reasons are in the "
+                   f"summary above and in {summary['out']}/summary.json)", err=True)
+        raise typer.Exit(1)
 
 
 @app.command("objects")
@@ -68,6 +80,8 @@ def label_meshes_cmd(
     scale: Annotated[Optional[float], typer.Option(help="Extra scale for meshes from a folder.")] = None,
     max_pairs: Annotated[Optional[int], typer.Option(help="Pairs sampled per object.")] = None,
     png: Annotated[Optional[bool], typer.Option("--png/--no-png", help="Write a PNG per object.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo finished items made with other settings "
+                                            "(without it they are an error naming the settings).")] = False,
 ):
     """Repair, subdivide and label object meshes with antipodal contact pairs."""
     from cpn_data.batch import parse_shard
@@ -75,11 +89,11 @@ def label_meshes_cmd(
 
     try:
         cfg = _config(config, **{"objects.scale": scale, "labels.max_pairs": max_pairs, "labels.png": png})
-        summary = label_meshes(cfg, objects, out, workers=workers, shard=parse_shard(shard), seed=seed,
-                               limit=limit)
+        summary = label_meshes(cfg, objects, _folder(out, "--out"), workers=workers, shard=parse_shard(shard), seed=seed,
+                               limit=limit, overwrite=overwrite)
     except (CpnError, OSError) as exc:
         _fail(exc)
-    _print_summary(summary)
+    _print_summary(summary, made="labelled")
 
 
 @app.command("train")
@@ -90,6 +104,8 @@ def train_cmd(
     epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Epochs (total, also when resuming).")] = None,
     config: ConfigOpt = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue from RUN/checkpoints/last.pt.")] = False,
+    init: Annotated[Optional[Path], typer.Option("--init", help="Start a new run from this model checkpoint "
+                                                 "(fine-tuning; its network settings and weights).")] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu or cuda (default: cuda if present).")] = None,
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of init, shuffling, pairs, augmentation.")] = None,
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", min=1, help="Volumes per step.")] = None,
@@ -101,7 +117,7 @@ def train_cmd(
     try:
         cfg = _config(config, **{"train.epochs": epochs, "train.seed": seed, "train.batch_size": batch_size,
                                  "train.num_workers": workers})
-        summary = train(cfg, data, run, resume=resume, device=device)
+        summary = train(cfg, data, _folder(run, "--run"), resume=resume, device=device, init=init)
     except (CpnError, OSError) as exc:
         _fail(exc)
     if summary["rank"] == 0:
@@ -160,6 +176,8 @@ def make_scenes_cmd(
     seed: SeedOpt = 0,
     save_depth: Annotated[Optional[bool], typer.Option("--save-depth/--no-save-depth",
                                                        help="Store the clean and noisy depth images.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo finished items made with other settings "
+                                            "(without it they are an error naming the settings).")] = False,
 ):
     """Simulate clutter scenes, fuse noisy TSDF volumes and label contact pairs in them."""
     from cpn_data.batch import parse_shard
@@ -168,11 +186,11 @@ def make_scenes_cmd(
     try:
         cfg = _config(config, **{"scene.num_objects": _counts(num_objects), "scene.mode": mode,
                                  "scene.views": views, "scene.save_depth": save_depth})
-        summary = make_scenes(cfg, objects, labels, out, num_scenes, workers=workers, shard=parse_shard(shard),
-                              seed=seed)
+        summary = make_scenes(cfg, objects, labels, _folder(out, "--out"), num_scenes, workers=workers, shard=parse_shard(shard),
+                              seed=seed, overwrite=overwrite)
     except (CpnError, OSError) as exc:
         _fail(exc)
-    _print_summary(summary)
+    _print_summary(summary, made="made")
 
 
 @app.command("show-scene")
@@ -186,7 +204,7 @@ def show_scene_cmd(
     from cpn_data.show import show_scene
 
     try:
-        for path in show_scene(file, out, labels):
+        for path in show_scene(file, _folder(out, "--out"), labels):
             typer.echo(str(path))
     except (CpnError, OSError) as exc:
         _fail(exc)

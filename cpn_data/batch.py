@@ -14,6 +14,7 @@ import fcntl
 import json
 import multiprocessing as mp
 import os
+import sys
 import time
 import traceback
 from dataclasses import dataclass
@@ -78,9 +79,31 @@ def _init_worker():
         pass
 
 
+def stale_items(items: Sequence[Item], out_dir: Path, suffix: str, differs: Callable[[Path], list[str]],
+                overwrite: bool = False) -> set[str]:
+    """Names of the finished items that were made with other settings, to be redone.
+
+    differs(path) gives the differing settings of a finished output (empty:
+    same settings). Without ``overwrite`` any such item is an InputError
+    naming the keys and the file, so a run never mixes items of two settings.
+    """
+    stale = {}
+    for it in items:
+        path = Path(out_dir) / f"{it.name}{suffix}"
+        if path.exists():
+            keys = differs(path)
+            if keys:
+                stale[it.name] = (path, keys)
+    if stale and not overwrite:
+        path, keys = next(iter(stale.values()))
+        raise InputError(f"{path}: made with other settings: {'; '.join(keys)} ({len(stale)} finished item(s) "
+                         f"differ); pass --overwrite to redo them, or keep their settings or pick another --out")
+    return set(stale)
+
+
 def run_batch(items: Sequence[Item], fn: Callable[[Item], dict], out_dir: Path, suffix: str,
-              workers: int = 1, desc: str = "items") -> list[dict]:
-    """Run ``fn`` on every item whose ``out_dir/<name><suffix>`` does not exist yet.
+              workers: int = 1, desc: str = "items", redo: set[str] = frozenset()) -> list[dict]:
+    """Run ``fn`` on every item whose ``out_dir/<name><suffix>`` does not exist yet (or is in ``redo``).
 
     fn must be picklable (a module-level function or functools.partial) and
     write its own output atomically. Returns this run's records (finished,
@@ -90,7 +113,7 @@ def run_batch(items: Sequence[Item], fn: Callable[[Item], dict], out_dir: Path, 
     out_dir.mkdir(parents=True, exist_ok=True)
     todo, records = [], []
     for it in items:
-        if (out_dir / f"{it.name}{suffix}").exists():
+        if (out_dir / f"{it.name}{suffix}").exists() and it.name not in redo:
             records.append({"name": it.name, "source": it.source, "status": "skipped",
                             "reason": "already done"})
         else:
@@ -116,7 +139,7 @@ def run_batch(items: Sequence[Item], fn: Callable[[Item], dict], out_dir: Path, 
 def _update_bar(bar, record: dict) -> None:
     bar.update(1)
     if record["status"] == "failed":
-        tqdm.write(f"  {record['name']}: {record['reason']}")
+        tqdm.write(f"  {record['name']}: {record['reason']}", file=sys.stderr)
 
 
 def write_text_atomic(path: Path, text: str) -> None:
@@ -140,7 +163,7 @@ def read_summary(path: Path) -> dict:
         pass
     bad = path.with_name(path.name + ".bad")
     os.replace(path, bad)
-    tqdm.write(f"warning: {path} was damaged; kept as {bad.name}, starting a new summary")
+    tqdm.write(f"warning: {path} was damaged; kept as {bad.name}, starting a new summary", file=sys.stderr)
     return {"items": {}}
 
 

@@ -5,11 +5,17 @@ Every command reads one TOML profile (``configs/default.toml`` by default,
 to one dataclass below; a key the dataclass does not know, or a value of the
 wrong type, raises :class:`ConfigError` naming the file and the key. Each
 stage owns its section; fields carry a comment with unit and meaning.
+
+The dataclass defaults *are* the default profile (``default.toml`` spells them
+out; a test keeps the two equal), so a file that sets only some keys means
+"the default profile except these keys".
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import os
 import sys
 import typing
 from dataclasses import dataclass, field
@@ -21,9 +27,12 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from cpn_data.errors import ConfigError
+from cpn_data.resources import PROJECT_ROOT, shipped
 
-PROJECT_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_CONFIG = PROJECT_ROOT / "configs" / "default.toml"
+DEFAULT_CONFIG = shipped("configs/default.toml")
+# Memory a TSDF grid takes per voxel while a scene is made (clean and noisy fusion, TSDF and weight in
+# float32 each, plus the saved copies); a grid that cannot fit in this machine's memory is refused up front.
+BYTES_PER_VOXEL = 32
 
 
 @dataclass(frozen=True)
@@ -40,7 +49,7 @@ class ObjectsConfig:
 @dataclass(frozen=True)
 class LabelsConfig:
     max_edge: float = 0.004  # subdivision: maximum edge length (m)
-    max_pairs: int = 1500  # contact pairs sampled per object (vertices drawn by surface area)
+    max_pairs: int = 1000  # contact pairs sampled per object (vertices drawn by surface area)
     friction: float = 0.3  # Coulomb friction coefficient; cone half-angle atan(0.3) = 16.7 deg
     approach_angles: int = 64  # approach directions tested around each grasp vector, over 2*pi
     width_margin: float = 0.01  # the hand opens to width + margin (capped at the max width) before closing (m)
@@ -70,6 +79,10 @@ class TsdfConfig:
             raise ConfigError(f"tsdf.shape must be three positive integers, got {list(self.shape)}")
         if len(self.origin) != 3:
             raise ConfigError(f"tsdf.origin must have three values, got {list(self.origin)}")
+        need, have = math.prod(self.shape) * BYTES_PER_VOXEL, _physical_memory()
+        if have and need > have:
+            raise ConfigError(f"tsdf.shape {list(self.shape)} is {math.prod(self.shape):.3g} voxels: about "
+                              f"{need / 2**30:.3g} GiB to fuse, more than this machine's {have / 2**30:.3g} GiB")
 
     @property
     def size(self) -> tuple[float, float, float]:
@@ -81,8 +94,8 @@ class TsdfConfig:
 class SceneConfig:
     mode: str = "pile"  # pile | packed | stacked
     num_objects: tuple[int, ...] = (5, 10, 15, 20)  # object counts, cycled over scenes
-    views: int = 20  # camera views per scene
-    save_views: tuple[int, ...] = (6, 11, 15, 20)  # write tsdf/<n> after fusing the first n views
+    views: int = 6  # camera views per scene (the paper: 20)
+    save_views: tuple[int, ...] = (2, 4, 6)  # write tsdf/<n> after fusing the first n views
     radius: tuple[float, float] = (0.5, 0.7)  # camera distance to the workspace centre (m)
     polar: tuple[float, float] = (0.0, 45.0)  # camera polar angle range (deg)
     width: int = 640  # image width (px)
@@ -187,8 +200,8 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    epochs: int = 50
-    batch_size: int = 24  # volumes per optimisation step, over all processes under torchrun
+    epochs: int = 10  # the paper: 50
+    batch_size: int = 4  # volumes per optimisation step, over all processes under torchrun (the paper: 24)
     lr: float = 5e-4  # Adam learning rate
     weight_decay: float = 5e-4  # Adam (L2) weight decay
     lr_decay: float = 0.95  # exponential learning-rate decay per epoch
@@ -344,6 +357,14 @@ class Config:
         return json.dumps(self.to_dict(), sort_keys=True)
 
 
+def _physical_memory() -> int:
+    """Bytes of RAM of this machine (0 where the system does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover
+        return 0
+
+
 def _positive(obj, section: str, *names: str) -> None:
     for name in names:
         value = getattr(obj, name)
@@ -381,6 +402,8 @@ def _coerce(value, hint, key: str):
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key} must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key} must be a finite number, got {value!r}")
         return float(value)
     if hint is str:
         if not isinstance(value, str):
@@ -427,6 +450,26 @@ def load_config(path: str | Path | None = None) -> Config:
         return config_from_dict(data)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
+
+
+def settings_diff(stored: dict, current: dict, prefix: str = "", ignore: tuple[str, ...] = ()) -> list[str]:
+    """Dotted keys whose values differ between two nested settings dicts, as 'key (A before, B now)'.
+
+    Lists and tuples compare equal element by element; keys in ``ignore``
+    (dotted, e.g. ``"labels.png"``) are skipped.
+    """
+    stored, current = json.loads(json.dumps(stored)), json.loads(json.dumps(current))
+    out = []
+    for key in sorted(set(stored) | set(current)):
+        full = f"{prefix}{key}"
+        if full in ignore:
+            continue
+        a, b = stored.get(key, "unset"), current.get(key, "unset")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += settings_diff(a, b, full + ".", ignore)
+        elif a != b:
+            out.append(f"{full} ({json.dumps(a)} before, {json.dumps(b)} now)")
+    return out
 
 
 def override(cfg: Config, **settings) -> Config:

@@ -1,0 +1,89 @@
+"""cpn eval-clutter end to end on a tiny object set: results.json, resume, shards, CLI."""
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from cpn_data.config import load_config, override
+from cpn_eval.clutter import evaluate, read_records
+from tests.meshes import box, write_obj
+
+
+@pytest.fixture(scope="module")
+def objects(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("objects")
+    write_obj(box([0.04, 0.04, 0.04]), folder / "cube.obj")
+    write_obj(box([0.03, 0.05, 0.06]), folder / "block.obj")
+    return folder
+
+
+def _cfg(rounds=2):
+    # the VGN protocol at half the image size, 2 objects per round: a few seconds per round
+    return override(load_config(), **{"eval.robot": "hand", "eval.rounds": rounds, "eval.num_objects": [2],
+                                      "eval.hand_width": 320, "eval.hand_height": 240, "eval.hand_focal": 270.0,
+                                      "eval.png_attempts": 1})
+
+
+def _outcomes(records):
+    return [(r["index"], r["objects"], r["removed"], r["end"],
+             [(a["reason"], a["grasp"]["position"]) for a in r["attempts"]]) for r in records]
+
+
+@pytest.fixture(scope="module")
+def full_run(objects, tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    return out, evaluate(_cfg(), str(objects), out, scorer="antipodal")
+
+
+def test_results_json(full_run):
+    out, results = full_run
+    on_disk = json.loads((out / "results.json").read_text())
+    s = on_disk["summary"]
+    assert set(on_disk) >= {"summary", "by_count", "rounds", "config"}
+    assert s["rounds"] == 2 and s["objects"] == sum(r["objects"] for r in on_disk["rounds"])
+    assert s["attempts"] == sum(len(r["attempts"]) for r in on_disk["rounds"]) > 0
+    assert s["gsr"] == round(s["successes"] / s["attempts"], 4) and s["dr"] == round(s["removed"] / s["objects"], 4)
+    assert s["successes"] >= 1  # two plain boxes: the antipodal baseline lifts at least one
+    for r in on_disk["rounds"]:
+        assert r["end"] in ("cleared", "two_failures", "no_grasp", "max_attempts")
+        for a in r["attempts"]:
+            assert set(a["grasp"]) >= {"position", "quaternion", "width", "score"}
+            assert a["timing_ms"]["detect"] > 0 and a["reason"] in ("success", "slipped", "collision")
+    assert (out / "png" / "round_000000_scene.png").is_file()
+    assert list((out / "png").glob("round_000000_attempt_0*.png"))
+
+
+def test_resume_gives_the_same_rounds(objects, full_run, tmp_path):
+    evaluate(_cfg(rounds=1), str(objects), tmp_path, scorer="antipodal")  # a run stopped after round 0
+    first = (tmp_path / "rounds" / "round_000000.json").stat().st_mtime_ns
+    evaluate(_cfg(rounds=2), str(objects), tmp_path, scorer="antipodal")  # resumed
+    assert (tmp_path / "rounds" / "round_000000.json").stat().st_mtime_ns == first  # not recomputed
+    assert _outcomes(read_records(tmp_path / "rounds")) == _outcomes(full_run[1]["rounds"])
+
+
+def test_shards_make_the_same_rounds(objects, full_run, tmp_path):
+    evaluate(_cfg(), str(objects), tmp_path, scorer="antipodal", shard=(1, 2))
+    records = read_records(tmp_path / "rounds")
+    assert [r["index"] for r in records] == [1]
+    assert _outcomes(records) == _outcomes(full_run[1]["rounds"][1:])
+
+
+def test_cli_prints_the_table(objects, tmp_path):
+    cfg_file = tmp_path / "eval.toml"
+    cfg_file.write_text("[eval]\nhand_width = 320\nhand_height = 240\nhand_focal = 270.0\npng_attempts = 0\n")
+    res = CliRunner().invoke(app, ["eval-clutter", "--objects", str(objects), "--out", str(tmp_path / "o"),
+                                   "--robot", "hand", "--scorer", "random", "--rounds", "1", "--num-objects", "1",
+                                   "--config", str(cfg_file)])
+    assert res.exit_code == 0, res.output
+    assert "GSR" in res.output and "all" in res.output
+    results = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert results["config"]["scorer"] == "random" and results["summary"]["rounds"] == 1
+
+
+def test_cli_bad_option_is_one_line(objects, tmp_path):
+    res = CliRunner().invoke(app, ["eval-clutter", "--objects", str(objects), "--out", str(tmp_path / "o"),
+                                   "--robot", "legs"])
+    assert res.exit_code == 2
+    assert "eval.robot must be arm or hand" in res.output
+    assert "Traceback" not in res.output

@@ -1,0 +1,89 @@
+"""Clutter-removal figures: ``cpn eval-clutter`` over a grid of protocols and scorers, side by side.
+
+Each cell (robot, mode, object count, scorer, noise) is one resumable
+evaluation in ``OUT/<cell>/`` with the same seed, so every scorer meets the
+same rounds (the same objects, poses and scales). Prints one JSON document
+with each cell's summary and wall time per attempt, and a Markdown table
+with ``--markdown``.
+
+    python bench/bench_eval.py --suite hand --rounds 40 --workers 2 [--objects procedural-test] [--markdown]
+    python bench/bench_eval.py --suite arm --rounds 20 --workers 2
+
+Suites: ``hand`` (VGN protocol: pile and packed, 5 objects, cpn / antipodal /
+random, clean depth), ``hand-noise`` (the same with Kinect noise), ``arm``
+(closed loop, pile, 5 and 10 objects, cpn / antipodal, Kinect noise).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cpn_data.config import load_config, override  # noqa: E402
+from cpn_eval.clutter import evaluate  # noqa: E402
+from cpn_eval.detect import DEFAULT_CHECKPOINT  # noqa: E402
+
+SUITES = {
+    "hand": [("hand", mode, 5, scorer, False) for mode in ("pile", "packed") for scorer in ("cpn", "antipodal", "random")],
+    "hand-noise": [("hand", mode, 5, scorer, True) for mode in ("pile", "packed") for scorer in ("cpn", "antipodal")],
+    "arm": [("arm", "pile", n, scorer, True) for n in (5, 10) for scorer in ("cpn", "antipodal")],
+    "arm-clean": [("arm", "pile", n, scorer, False) for n in (5,) for scorer in ("cpn", "antipodal")],
+}
+
+
+def cell_name(robot, mode, n, scorer, noisy) -> str:
+    return f"{robot}_{mode}_{n}_{scorer}_{'noisy' if noisy else 'clean'}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--suite", choices=sorted(SUITES), action="append", required=True)
+    ap.add_argument("--objects", default="procedural-test")
+    ap.add_argument("--rounds", type=int, default=40)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--out", default=str(ROOT / "out" / "bench_eval"))
+    ap.add_argument("--markdown", action="store_true")
+    args = ap.parse_args()
+
+    rows = []
+    for suite in args.suite:
+        for robot, mode, n, scorer, noisy in SUITES[suite]:
+            cfg = override(load_config(args.config), **{"eval.robot": robot, "eval.mode": mode,
+                                                        "eval.num_objects": [n], "eval.rounds": args.rounds})
+            name = cell_name(robot, mode, n, scorer, noisy)
+            start = time.perf_counter()
+            res = evaluate(cfg, args.objects, Path(args.out) / name, scorer=scorer,
+                           checkpoint=args.checkpoint if scorer == "cpn" else None, noise_on=noisy,
+                           workers=args.workers, seed=args.seed)
+            s = res["summary"]
+            times = [a["timing_ms"]["total"] / 1e3 for r in res["rounds"] for a in r["attempts"]]
+            times.sort()
+            rows.append({"cell": name, "robot": robot, "mode": mode, "objects": n, "scorer": scorer,
+                         "noise": noisy, **{k: s[k] for k in ("gsr", "gsr_without_joint_limit", "dr", "attempts",
+                                                             "successes", "rounds", "no_grasp_rounds", "failures")},
+                         "median_attempt_s": round(times[len(times) // 2], 2) if times else None,
+                         "wall_s": round(time.perf_counter() - start, 1)})
+            print(json.dumps(rows[-1]), file=sys.stderr)
+    print(json.dumps({"objects": args.objects, "seed": args.seed, "cells": rows}, indent=1))
+    if args.markdown:
+        print("\n| robot | mode | objects | scorer | noise | rounds | attempts | GSR % | DR % | no-grasp rounds | "
+              "failures | s / attempt (median) |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for r in rows:
+            pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+            fails = ", ".join(f"{k} {v}" for k, v in r["failures"].items()) or "-"
+            print(f"| {r['robot']} | {r['mode']} | {r['objects']} | {r['scorer']} | {'on' if r['noise'] else 'off'} | "
+                  f"{r['rounds']} | {r['attempts']} | {pct(r['gsr'])} | {pct(r['dr'])} | {r['no_grasp_rounds']} | "
+                  f"{fails} | {r['median_attempt_s']} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -124,7 +124,7 @@ def closed_loop_attempt(job, world, arm, detector, rng) -> tuple:
         target = loop.observe_target(motion.clock)
         reason = motion.period_step(target) or motion.contact_reason(objects_allowed=False)
         if reason is not None:
-            detail = f"joints {[j + 1 for j in motion.limited]}" if reason == "joint_limit" else ""
+            detail = motion.failure_detail(reason)
             return loop.best, Outcome(False, reason, detail=detail), loop.result, dict(loop.ms, frames=loop.frames)
         if loop.best is not None and np.linalg.norm(target[:3, 3] - arm.tcp_pose()[:3, 3]) < 0.01:
             break  # at the pre-grasp position while still above min_height (a tall object)

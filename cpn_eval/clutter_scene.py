@@ -15,7 +15,8 @@ Two protocols (README "cpn eval-clutter"):
   the workspace are removed.
 
 Objects come from any object set (:func:`cpn_data.objects.resolve_objects`):
-the mesh (a URDF's collision mesh) is repaired, concave ones are split by
+the mesh (a URDF's collision mesh) is repaired (one that cannot be is used
+as it is, its mass from its convex hull), concave ones are split by
 V-HACD (cached under ``OUT/collision``; PyBullet would otherwise collide with
 the hull), and a URDF's ``<contact><lateral_friction>`` is kept.
 """
@@ -30,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from cpn_data import camera
+from cpn_data.errors import InputError
 from cpn_data.geometry import make_transform, random_rotation
 from cpn_data.grid import Grid
 from cpn_data.mesh import _from_manifold, repair
@@ -61,10 +63,18 @@ def _urdf_friction(path: str) -> float | None:
 @functools.lru_cache(maxsize=512)
 def _shape(cfg, spec: ObjectSpec, cache_dir: str) -> tuple[ObjectShape, float]:
     mesh = load_object_mesh(spec)
-    solid, _ = repair(mesh, spec.name)
-    m = _from_manifold(solid)
+    try:
+        m, watertight = _from_manifold(repair(mesh, spec.name)[0]), True
+    except InputError:  # e.g. non-manifold edges: simulate the mesh as it is, mass from its hull
+        m, watertight = mesh, False
     lab = types.SimpleNamespace(object=spec.name, vertices=np.asarray(m.vertices), faces=np.asarray(m.faces))
     shape = object_shape(cfg, lab, [Path(cache_dir)], (0.8, 0.3, 0.3, 1.0))
+    if not watertight:
+        hull = m.convex_hull
+        com = np.asarray(hull.center_mass, dtype=np.float64)
+        shape = dataclasses.replace(shape, centre_of_mass=com, mass=max(cfg.scene.density * hull.volume,
+                                                                       cfg.scene.min_mass),
+                                    radius=float(np.linalg.norm(lab.vertices - com, axis=1).max()))
     friction = _urdf_friction(spec.path) if spec.kind == "urdf" else None
     return shape, cfg.scene.friction if friction is None else friction
 

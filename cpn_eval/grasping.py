@@ -120,6 +120,7 @@ class ArmMotion:
         self.on_period = on_period
         self.clock = 0.0  # simulated seconds of motion
         self.limited: list[int] = []  # joints at their limit when a move ended with joint_limit
+        self.touched = ""  # what touched what when a move ended with a collision
 
     def velocity_towards(self, T_target: np.ndarray) -> np.ndarray:
         """Eq. 1, plus a null-space pull of the joints towards the middle of their range."""
@@ -153,8 +154,17 @@ class ArmMotion:
         arm, palm, fingers = self.arm.touching()
         hand = palm | fingers
         if arm or hand & _static_ids(self.world) or (hand and not objects_allowed):
+            name = {u: (b.name if (b := self.world.body_by_uid(u)) else str(u)) for u in arm | hand}
+            self.touched = ", ".join(f"{part} on {name[u]}" for part, ids in
+                                     (("arm", arm), ("palm", palm), ("fingers", fingers)) for u in sorted(ids))
             return "collision"
         return None
+
+    def failure_detail(self, reason: str) -> str:
+        """Which joints (1-based) were at their limit, or what touched what."""
+        if reason == "joint_limit":
+            return f"joints {[j + 1 for j in self.limited]}"
+        return self.touched if reason == "collision" else ""
 
     def move_to(self, T_target, objects_allowed: bool = False, check_contacts: bool = True,
                 timeout: float | None = None, goal: np.ndarray | None = None) -> str | None:
@@ -211,7 +221,7 @@ def grasp_with_arm(motion: ArmMotion, grasp, cfg, to_pregrasp: bool = True) -> O
     T_grasp = flip_closer(grasp.pose, arm.tcp_pose()[:3, :3])
 
     def done(ok, reason, held=None, opening=0.0):
-        detail = f"joints {[j + 1 for j in motion.limited]}" if reason == "joint_limit" else ""
+        detail = motion.failure_detail(reason)
         return Outcome(ok, reason, held, opening, {"execute": 1e3 * (time.perf_counter() - t0)}, detail)
 
     arm.fingers.command(opening_for(grasp, cfg))

@@ -70,7 +70,7 @@ class PandaArm:
 
     def __init__(self, world, T_world_base: np.ndarray, ecfg):
         self.world, self.client = world, world.client
-        self.uid = world.add_urdf("panda", panda_urdf(), T_world_base, fixed=True)
+        self.uid = world.add_urdf("panda", robot_urdf(hand_only=False), T_world_base, fixed=True)
         info = [pybullet.getJointInfo(self.uid, j, physicsClientId=self.client) for j in ARM_JOINTS]
         self.lower = np.array([i[8] for i in info])
         self.upper = np.array([i[9] for i in info])
@@ -147,25 +147,31 @@ class PandaArm:
         return arm, palm, fingers
 
 
-@functools.lru_cache(maxsize=1)
-def hand_urdf() -> Path:
-    """A URDF of the Panda hand alone (hand and finger links of ``panda.urdf``), written once per process.
+@functools.lru_cache(maxsize=2)
+def robot_urdf(hand_only: bool) -> Path:
+    """A copy of pybullet's ``panda.urdf`` without visual shapes, written once per process.
 
-    Mesh paths point into pybullet_data. Its base link is ``panda_hand``.
+    hand_only: just the hand and finger links (base link ``panda_hand``), for the
+    floating hand. Mesh paths point into pybullet_data. Without visual shapes the
+    cameras see the scene and not the robot (PyBullet's software renderer spends
+    seconds a frame on the arm's detailed meshes; a real system masks the robot
+    out of its depth images).
     """
     root = ET.parse(panda_urdf()).getroot()
     mesh_dir = pybullet_data_path() / PANDA_DIR
-    robot = ET.Element("robot", name="panda_hand")
+    robot = ET.Element("robot", name="panda_hand" if hand_only else root.get("name", "panda"))
     for link in root.findall("link"):
-        if link.get("name") in HAND_LINKS:
-            for mesh in link.iter("mesh"):
-                mesh.set("filename", str(mesh_dir / mesh.get("filename").replace("package://", "")))
-            robot.append(link)
+        if hand_only and link.get("name") not in HAND_LINKS:
+            continue
+        for visual in link.findall("visual"):
+            link.remove(visual)
+        for mesh in link.iter("mesh"):
+            mesh.set("filename", str(mesh_dir / mesh.get("filename").replace("package://", "")))
+        robot.append(link)
     for joint in root.findall("joint"):
-        if joint.find("child").get("link") in HAND_LINKS[1:]:
-            joint.remove(joint.find("mimic")) if joint.find("mimic") is not None else None
+        if not hand_only or joint.find("child").get("link") in HAND_LINKS[1:]:
             robot.append(joint)
-    path = Path(tempfile.mkdtemp(prefix="cpn_hand_")) / "panda_hand.urdf"
+    path = Path(tempfile.mkdtemp(prefix="cpn_panda_")) / ("panda_hand.urdf" if hand_only else "panda.urdf")
     ET.ElementTree(robot).write(path)
     return path
 
@@ -179,7 +185,7 @@ class FloatingHand:
     def __init__(self, world, T_world_tcp: np.ndarray, opening: float, ecfg):
         self.world, self.client, self.ecfg = world, world.client, ecfg
         T_world_hand = np.asarray(T_world_tcp) @ T_TCP_HAND
-        self.uid = world.add_urdf("hand", hand_urdf(), T_world_hand, fixed=False)
+        self.uid = world.add_urdf("hand", robot_urdf(hand_only=True), T_world_hand, fixed=False)
         dyn = pybullet.getDynamicsInfo(self.uid, -1, physicsClientId=self.client)
         self.T_hand_com = _pose(dyn[3], dyn[4])  # the base's inertial frame, which PyBullet moves
         self.fingers = _Fingers(self.client, self.uid, (0, 1), ecfg.finger_friction, ecfg.finger_force,

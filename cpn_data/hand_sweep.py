@@ -9,6 +9,7 @@ that distance of one of its vertices).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -18,6 +19,7 @@ from cpn_data import gripper
 
 RHO_BIN = 0.001  # radial bin of the hand lookup tables (m)
 PHI_BINS_PER_ANGLE = 8  # angular bins of the lookup tables per approach-angle step
+Y_TOLERANCE = 1e-6  # m; box y ranges grow by this for the float32 rounding of the point coordinates
 CHUNK_ELEMENTS = 4_000_000  # (pairs x points) handled at once by HandSweep (memory ~ 40 bytes each)
 
 
@@ -51,7 +53,9 @@ class HandSweep:
     x-z rectangle at angle k depends on (rho, phi) only: a table over
     (rho, phi) bins holds the set of colliding angles as bits, made
     conservative by inflating the rectangles by the bin size. The y extent is
-    tested exactly (fingers move with the opening).
+    tested exactly: the y ranges of a part's boxes (fingers move with the
+    opening) cut the y axis into intervals, each with the table of the boxes
+    that cover it, so a point needs one lookup per part.
 
     num_angles: K; margin: inflation of every box (m) on all sides.
     """
@@ -59,19 +63,12 @@ class HandSweep:
     def __init__(self, num_angles: int, margin: float):
         self.k = int(num_angles)
         self.margin = float(margin)
-        boxes = gripper.hand_boxes(0.0)  # (3, 2, 3) palm, left, right; only y moves with the opening
-        self.y0 = boxes[:, :, 1].copy()  # (3, 2) y ranges at zero opening
-        self.side = np.array([0.0, 0.5, -0.5])  # y shift per unit opening
-        self.tables, self.rho_max = _sweep_tables(self.k, round(self.margin, 6))
-        self.phi_bins = self.tables.shape[2]
-        self.flat_tables = self.tables.reshape(3, -1, self.tables.shape[-1])  # (3, R * PHI, W)
-        # every point in a box lies in this y band (the palm's, which spans the fingers at any opening)
-        top = boxes[1:, :, 1] + 0.5 * gripper.MAX_WIDTH * self.side[1:, None]
-        self.band = (min(self.y0[0, 0], top.min()) - self.margin, max(self.y0[0, 1], top.max()) + self.margin)
-        if self.band != (self.y0[0, 0] - self.margin, self.y0[0, 1] + self.margin):
-            raise ValueError("HandSweep: the fingers reach past the palm along y")
-        xz = boxes[1:, :, [0, 2]]
-        self.finger_rho = float(np.sqrt((np.abs(xz).max(axis=1) ** 2).sum(axis=1)).max() + self.margin + 2 * RHO_BIN)
+        self.parts, self.rho_max, self.phi_bins = _sweep_tables(self.k, round(self.margin, 6))
+        self.words = -(-self.k // 64)
+        # every point in a box lies in this y band, at any opening
+        ends = [(p.edges[0] + min(0.0, p.side * gripper.MAX_WIDTH), p.edges[-1] + max(0.0, p.side * gripper.MAX_WIDTH))
+                for p in self.parts]
+        self.band = (min(e[0] for e in ends), max(e[1] for e in ends))
 
     def collisions(self, centres, g, e1, e2, openings, points, pair_owner=None, point_owner=None) -> np.ndarray:
         """(P, K) bool: approach k of pair p puts a point inside an (inflated) hand box.
@@ -83,10 +80,11 @@ class HandSweep:
         labels already hold).
         """
         P = len(centres)
-        hit = np.zeros((P, self.tables.shape[-1]), dtype=np.uint64)
+        hit = np.zeros((P, self.words), dtype=np.uint64)
         if P == 0 or len(points) == 0:
             return _unpack(hit, self.k)
         pts = np.asarray(points, dtype=np.float32)
+        openings = np.asarray(openings, dtype=np.float64)
         pair_owner = np.full(P, -2) if pair_owner is None else np.asarray(pair_owner)
         point_owner = np.full(len(pts), -1) if point_owner is None else np.asarray(point_owner)
         reach = float(np.hypot(max(-self.band[0], self.band[1]), self.rho_max))  # farthest a box point gets
@@ -123,50 +121,70 @@ class HandSweep:
         cand &= Y <= f32(self.band[1])
         cand &= point_owner.astype(np.int32)[None, :] != pair_owner.astype(np.int32)[:, None]
         ci, ni = np.nonzero(cand)  # sorted by pair
-        out = np.zeros((C, self.tables.shape[-1]), dtype=np.uint64)
+        out = np.zeros((C, self.words), dtype=np.uint64)
         if len(ci) == 0:
             return out
         flat = ci * N + ni
         rho = np.sqrt(R2.ravel()[flat])
-        rho_bin = np.minimum((rho * f32(1.0 / RHO_BIN)).astype(np.int64), self.tables.shape[1] - 1)
-        phi_bin = (np.arctan2(B.ravel()[flat], A.ravel()[flat]) * f32(self.phi_bins / (2 * np.pi))).astype(np.int64)
-        phi_bin = np.where(phi_bin < 0, phi_bin + self.phi_bins - 1, phi_bin)  # truncation -> floor below 0
-        cell = rho_bin * self.phi_bins + phi_bin
-        words = np.take(self.flat_tables[0], cell, axis=0)  # palm: its y range is the band itself
-        fingers = np.flatnonzero(rho < f32(self.finger_rho))
-        if len(fingers):
-            y = Y.ravel()[flat[fingers]]
-            shift = 0.5 * openings[ci[fingers]]
-            for box in (1, 2):
-                lo = self.y0[box, 0] + self.side[box] * 2 * shift - self.margin
-                hi = self.y0[box, 1] + self.side[box] * 2 * shift + self.margin
-                inside = fingers[(y >= lo) & (y <= hi)]
-                words[inside] |= np.take(self.flat_tables[box], cell[inside], axis=0)
+        rho_bin = (rho * f32(1.0 / RHO_BIN)).astype(np.int64)  # rho >= 0: truncation is floor
+        phi = np.arctan2(B.ravel()[flat], A.ravel()[flat]) * f32(self.phi_bins / (2 * np.pi))
+        phi_bin = np.floor(phi).astype(np.int64) % self.phi_bins  # floor: just below 0 is the last bin
+        y = Y.ravel()[flat].astype(np.float64)
+        words = np.zeros((len(ci), self.words), dtype=np.uint64)
+        for part in self.parts:
+            sel = np.flatnonzero(rho_bin < part.rho_bins)
+            if len(sel) == 0:
+                continue
+            interval = np.searchsorted(part.edges, y[sel] - part.side * openings[ci[sel]], side="right")
+            row = (interval * part.rho_bins + rho_bin[sel]) * self.phi_bins + phi_bin[sel]
+            words[sel] |= np.take(part.tables, row, axis=0)
         starts = np.flatnonzero(np.r_[True, ci[1:] != ci[:-1]])
         out[ci[starts]] = np.bitwise_or.reduceat(words, starts, axis=0)
         return out
 
 
-@lru_cache(maxsize=8)
-def _sweep_tables(num_angles: int, margin: float) -> tuple[np.ndarray, float]:
-    """(3, R, PHI, W) uint64 colliding-angle bits per (box, rho bin, phi bin), and rho_max (m)."""
-    boxes = gripper.hand_boxes(0.0)
-    xz = boxes[:, :, [0, 2]]  # (3, 2, 2) x-z rectangles in the TCP frame
-    corners = np.abs(xz).max(axis=1)
-    rho_max = float(np.sqrt((corners ** 2).sum(axis=1)).max() + margin + 2 * RHO_BIN)
-    nr = int(np.ceil(rho_max / RHO_BIN))
+@dataclass(frozen=True)
+class _PartTables:
+    """Lookup tables of one hand part.
+
+    edges: (I - 1,) y values (m, at zero opening, boxes inflated) that cut the
+    y axis into I intervals (np.searchsorted(edges, y, "right") is the
+    interval of y); side: y shift per metre of opening; rho_bins: R;
+    tables: (I * R * PHI, W) uint64 colliding-angle bits per (interval, rho
+    bin, phi bin), the union over the part's boxes that cover the interval.
+    """
+
+    edges: np.ndarray
+    side: float
+    rho_bins: int
+    tables: np.ndarray
+
+
+@lru_cache(maxsize=4)
+def _sweep_tables(num_angles: int, margin: float) -> tuple[list[_PartTables], float, int]:
+    """Tables of the palm and the fingers, rho_max (m) and the number of phi bins."""
+    boxes, parts = gripper.hand_boxes(0.0), gripper.box_parts()
     nphi = PHI_BINS_PER_ANGLE * num_angles
-    rho = (np.arange(nr) + 0.5) * RHO_BIN  # (R,)
     dphi = 2 * np.pi / nphi
-    phi = (np.arange(nphi) + 0.5) * dphi  # (PHI,)
-    t = 2 * np.pi * np.arange(num_angles) / num_angles  # (K,)
-    cell = np.sqrt((0.5 * RHO_BIN) ** 2 + ((rho + 0.5 * RHO_BIN) * 0.5 * dphi) ** 2)  # (R,) half-diagonal of a bin
-    psi = phi[:, None] - t[None, :]  # (PHI, K)
-    x = rho[:, None, None] * np.sin(psi)[None]  # (R, PHI, K)
-    z = rho[:, None, None] * np.cos(psi)[None]
-    grow = (margin + cell)[:, None, None]
-    tables = []
-    for (xlo, zlo), (xhi, zhi) in xz:
-        inside = (x >= xlo - grow) & (x <= xhi + grow) & (z >= zlo - grow) & (z <= zhi + grow)
-        tables.append(_pack(inside))
-    return np.stack(tables), rho_max
+    psi = (np.arange(nphi) + 0.5)[:, None] * dphi - 2 * np.pi * np.arange(num_angles)[None, :] / num_angles
+    part_rho = [float(np.sqrt((np.abs(boxes[parts == p][:, :, [0, 2]]).max(axis=1) ** 2).sum(axis=1)).max()
+                      + margin + 2 * RHO_BIN) for p in (gripper.PALM, gripper.LEFT, gripper.RIGHT)]
+    out = []
+    for p, rho_max in zip((gripper.PALM, gripper.LEFT, gripper.RIGHT), part_rho):
+        nr = int(np.ceil(rho_max / RHO_BIN))
+        rho = (np.arange(nr) + 0.5) * RHO_BIN  # (R,) bin centres
+        x = rho[:, None, None] * np.sin(psi)[None]  # (R, PHI, K)
+        z = rho[:, None, None] * np.cos(psi)[None]
+        cell = np.sqrt((0.5 * RHO_BIN) ** 2 + ((rho + 0.5 * RHO_BIN) * 0.5 * dphi) ** 2)  # half-diagonal of a bin
+        grow = (margin + cell)[:, None, None]
+        own = boxes[parts == p]
+        y_lo, y_hi = own[:, 0, 1] - margin - Y_TOLERANCE, own[:, 1, 1] + margin + Y_TOLERANCE
+        edges = np.unique(np.concatenate([y_lo, y_hi]))
+        per_box = [_pack((x >= lo[0] - grow) & (x <= hi[0] + grow) & (z >= lo[2] - grow) & (z <= hi[2] + grow))
+                   for lo, hi in own]  # (R, PHI, W) each
+        tables = np.zeros((len(edges) + 1, nr, nphi, per_box[0].shape[-1]), dtype=np.uint64)
+        for i in range(1, len(edges)):  # interval i is [edges[i-1], edges[i])
+            for b in np.flatnonzero((y_lo <= edges[i - 1]) & (y_hi >= edges[i])):
+                tables[i] |= per_box[b]
+        out.append(_PartTables(edges, float(gripper.PART_SIDE[p]), nr, tables.reshape(-1, tables.shape[-1])))
+    return out, max(part_rho), nphi

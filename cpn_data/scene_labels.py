@@ -107,16 +107,12 @@ def table_collisions(centres, g, e1, e2, openings, num_angles: int, table_z: flo
     zk = np.cos(t)[None] * e1[:, 2:3] + np.sin(t)[None] * e2[:, 2:3]  # (P, K) z of the approach
     xk = np.cos(t)[None] * e2[:, 2:3] - np.sin(t)[None] * e1[:, 2:3]  # (P, K) z of the TCP x axis
     lowest = np.full(zk.shape, np.inf)
-    boxes = gripper.hand_boxes(0.0)
-    side = (0.0, 0.5, -0.5)
-    for (lo, hi), s in zip(boxes, side):
-        for cx in (lo[0], hi[0]):
-            for cz in (lo[2], hi[2]):
-                for cy in (lo[1], hi[1]):
-                    y = cy + s * openings  # (P,)
-                    z = centres[:, 2:3] + cx * xk + cz * zk + (y * g[:, 2])[:, None]
-                    lowest = np.minimum(lowest, z)
-    return lowest < table_z
+    side = gripper.PART_SIDE[gripper.box_parts()]
+    for (lo, hi), s in zip(gripper.hand_boxes(0.0), side):  # a box's lowest corner: the lowest end on each axis
+        y = np.minimum((lo[1] + s * openings) * g[:, 2], (hi[1] + s * openings) * g[:, 2])  # (P,)
+        z = np.minimum(lo[0] * xk, hi[0] * xk) + np.minimum(lo[2] * zk, hi[2] * zk) + y[:, None]
+        lowest = np.minimum(lowest, z)
+    return centres[:, 2:3] + lowest < table_z
 
 
 def wall_points(tray, spacing: float) -> np.ndarray:

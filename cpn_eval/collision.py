@@ -1,7 +1,7 @@
 """Hand collision check on a TSDF: count the hand's collision points in occupied space.
 
-The points are :func:`cpn_data.gripper.collision_points` (the surfaces of the
-hand's collision boxes). A point is occupied when it falls in a voxel with
+The points are :func:`cpn_data.gripper.collision_points` (the surface of the
+hand's union of collision boxes). A point is occupied when it falls in a voxel with
 TSDF < 0 (unknown space, -1, included) or lies below the table top; points
 outside the grid but above the table count as free (the grid is the
 workspace; nothing is known to be there).
@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from cpn_data.grid import Grid
-from cpn_data.gripper import MAX_WIDTH, collision_points, hand_boxes
+from cpn_data.gripper import LEFT, MAX_WIDTH, PALM, RIGHT, part_collision_points
 
 # World height of the table top (DESIGN.md section 3); the table continues beyond the grid.
 TABLE_Z = 0.0
@@ -31,21 +31,11 @@ class HandPoints:
     """
 
     def __init__(self, spacing: float, device="cpu"):
-        pts = collision_points(MAX_WIDTH, spacing).astype(np.float64)
-        boxes = hand_boxes(MAX_WIDTH)
-        eps = 1e-6
-
-        def inside(box):
-            return np.all((pts >= box[0] - eps) & (pts <= box[1] + eps), axis=-1)
-
-        on_palm = inside(boxes[0]) & np.any((np.abs(pts - boxes[0][0]) < eps) | (np.abs(pts - boxes[0][1]) < eps),
-                                            axis=-1)  # the palm's own surface points stay with the palm
-        left = inside(boxes[1]) & ~on_palm
-        right = inside(boxes[2]) & ~on_palm & ~left
-        palm = ~(left | right)
+        pts, part = part_collision_points(MAX_WIDTH, spacing)
         as_t = lambda a: torch.as_tensor(a, dtype=torch.float32, device=device)  # noqa: E731
-        palm_pts = pts[palm][np.argsort(-pts[palm][:, 2], kind="stable")]  # nearest the fingers first
-        self.palm, self.left, self.right = as_t(palm_pts), as_t(pts[left]), as_t(pts[right])
+        palm = pts[part == PALM]
+        palm = palm[np.argsort(-palm[:, 2], kind="stable")]  # nearest the fingers first
+        self.palm, self.left, self.right = as_t(palm), as_t(pts[part == LEFT]), as_t(pts[part == RIGHT])
 
     def __len__(self) -> int:
         return len(self.palm) + len(self.left) + len(self.right)

@@ -12,15 +12,15 @@ from pathlib import Path
 
 import numpy as np
 
-from cpn_data.gripper import HAND_DEPTH, MAX_WIDTH, hand_boxes
+from cpn_data.gripper import HAND_DEPTH, MAX_WIDTH, part_bounds
 
 MAX_FACES = 30000  # surface triangles drawn at most (subsampled beyond)
 LIGHT = np.array([0.3, -0.5, 1.0])  # direction towards the light, world frame
 
 
 def hand_outline(opening: float) -> np.ndarray:
-    """(5, 2, 3) line segments of the hand outline, TCP frame, metres (from :func:`hand_boxes`)."""
-    palm, left, _ = hand_boxes(min(opening, MAX_WIDTH))
+    """(5, 2, 3) line segments of the hand outline, TCP frame, metres (from :func:`part_bounds`)."""
+    palm, left, _ = part_bounds(min(opening, MAX_WIDTH))
     tip, face, y = left[1, 2], palm[1, 2], opening / 2.0
     return np.array([
         [[0, y, tip], [0, y, face]],  # left finger

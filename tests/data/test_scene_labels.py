@@ -8,7 +8,7 @@ from cpn_data.config import load_config, override
 from cpn_data.geometry import approach_basis, grasp_frames, invert_transform, make_transform, normalize, \
     random_rotation, transform_points
 from cpn_data.grid import Grid
-from cpn_data.scene_labels import HandSweep, SceneObject, label_scene, mismatched_pairs, surface_mask, \
+from cpn_data.scene_labels import SceneObject, label_scene, mismatched_pairs, surface_mask, \
     table_collisions, world_pairs
 from cpn_data.scenes import fuse, render_views, scene_tray
 from cpn_data.simulation import World
@@ -33,56 +33,10 @@ def box_labels(name: str, size, pairs=(), labels=None, free=None) -> ObjectLabel
                         free_mask=np.packbits(free, axis=1).reshape(m, K // 8))
 
 
-def _pair_frames(rng, n):
-    c = rng.uniform(0.1, 0.3, size=(n, 3))
-    g = normalize(rng.normal(size=(n, 3)))
-    e1, e2 = approach_basis(g)
-    return c, g, e1, e2
-
-
-def _brute_force(c, g, e1, e2, openings, points, margin):
-    t = 2 * np.pi * np.arange(K) / K
-    hit = np.zeros((len(c), K), dtype=bool)
-    for m in range(len(c)):
-        boxes = gripper.hand_boxes(openings[m])
-        boxes[:, 0] -= margin
-        boxes[:, 1] += margin
-        z = np.cos(t)[:, None] * e1[m] + np.sin(t)[:, None] * e2[m]
-        frames = grasp_frames(np.repeat(c[m:m + 1] - 0.01 * g[m], K, 0), np.repeat(c[m:m + 1] + 0.01 * g[m], K, 0), z)
-        for k in range(K):
-            hit[m, k] = gripper.points_in_boxes(transform_points(invert_transform(frames[k]), points), boxes).any()
-    return hit
-
-
-@pytest.mark.parametrize("margin", [0.0, 0.003])
-def test_hand_sweep_is_conservative_and_close_to_the_exact_box_test(margin):
-    rng = np.random.default_rng(0)
-    c, g, e1, e2 = _pair_frames(rng, 25)
-    openings = rng.uniform(0.02, gripper.MAX_WIDTH, size=25)
-    points = rng.uniform(0.0, 0.4, size=(60, 3))
-    sweep = HandSweep(K, margin).collisions(c, g, e1, e2, openings, points)
-    exact = _brute_force(c, g, e1, e2, openings, points, margin)
-    assert 0.2 < exact.mean() < 0.9
-    assert not (exact & ~sweep).any()  # never misses a collision
-    assert (sweep & ~exact).sum() <= 0.02 * exact.sum()  # and adds few (bins are 1 mm)
-
-
-def test_hand_sweep_known_point_and_owner_exclusion():
-    c, g = np.array([[0.2, 0.2, 0.1]]), np.array([[1.0, 0.0, 0.0]])
-    e1, e2 = approach_basis(g)  # e1 = -z: angle 0 approaches straight down
-    np.testing.assert_allclose(e1[0], [0, 0, -1], atol=1e-12)
-    palm = c + np.array([0.0, 0.0, 0.08])  # 8 cm above the TCP: inside the palm when approaching downwards
-    hit = HandSweep(K, 0.0).collisions(c, g, e1, e2, np.array([0.05]), palm)[0]
-    assert hit[0] and not hit[K // 2]  # from below, the point is 8 cm in front of the fingertips
-    assert hit.sum() < K // 4
-    none = HandSweep(K, 0.0).collisions(c, g, e1, e2, np.array([0.05]), palm, pair_owner=[3], point_owner=[3])
-    assert not none.any()
-
-
 def test_table_collisions_known_heights():
     g = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     e1, e2 = approach_basis(g)
-    tip = gripper.hand_boxes(0.05)[1, 1, 2]  # fingertips reach this far past the TCP (8.8 mm)
+    tip = gripper.part_bounds(0.05)[gripper.LEFT, 1, 2]  # fingertips reach this far past the TCP (8.8 mm)
     c = np.array([[0.2, 0.2, tip + 0.002], [0.2, 0.2, tip - 0.002]])
     hit = table_collisions(c, g, e1, e2, np.array([0.05, 0.05]), K)
     assert not hit[0, 0] and hit[1, 0]  # straight down: fingertips just above / below the table top

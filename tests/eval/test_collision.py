@@ -2,7 +2,7 @@
 import numpy as np
 import torch
 
-from cpn_data.gripper import collision_points, hand_boxes
+from cpn_data.gripper import PALM, collision_points, part_bounds
 from cpn_eval.collision import HandPoints, OccupancyLookup, count_occupied
 from tests.eval.synthetic import cube_on_table, grid_for, tsdf_volume
 
@@ -55,5 +55,5 @@ def test_palm_skipped_above_the_limit():
     full = count_occupied(lookup, HandPoints(0.005), T, torch.tensor([0.02]))
     part = count_occupied(lookup, HandPoints(0.005), T, torch.tensor([0.02]), limit=0)
     assert 0 < part <= full
-    palm = hand_boxes(0.02)[0]
+    palm = part_bounds(0.02)[PALM]
     assert palm[1, 2] < 0  # the palm sits behind the TCP

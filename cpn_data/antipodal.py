@@ -108,10 +108,10 @@ def free_approaches(points: np.ndarray, p1: np.ndarray, p2: np.ndarray, num_angl
     return free
 
 
-def label_pairs(mesh: trimesh.Trimesh, cfg, rng: np.random.Generator) -> dict:
+def label_pairs(mesh: trimesh.Trimesh, cfg, rng: np.random.Generator, width_margin: float) -> dict:
     """Sample and label contact pairs on a watertight, subdivided mesh (object frame, metres).
 
-    cfg: LabelsConfig. Returns a dict of arrays p1, p2, n1, n2 (M, 3), label
+    cfg: LabelsConfig; width_margin: the hand opens to min(width + margin, MAX_WIDTH) (``gripper.width_margin``). Returns a dict of arrays p1, p2, n1, n2 (M, 3), label
     (M,) uint8, quality (M,) float32, free (M, A) bool.
     """
     idx = sample_vertices(mesh, cfg.max_pairs, rng)
@@ -122,7 +122,7 @@ def label_pairs(mesh: trimesh.Trimesh, cfg, rng: np.random.Generator) -> dict:
     antipodal = worst <= np.arctan(cfg.friction)
     widths = np.linalg.norm(p2 - p1, axis=1)
     points = split_points(np.asarray(mesh.vertices), np.asarray(mesh.faces), cfg.max_edge)
-    free = free_approaches(points, p1, p2, cfg.approach_angles, cfg.width_margin, cfg.max_edge)
+    free = free_approaches(points, p1, p2, cfg.approach_angles, width_margin, cfg.max_edge)
     label = antipodal & (widths <= gripper.MAX_WIDTH) & free.any(axis=1)
     return dict(p1=p1, p2=p2, n1=n1, n2=n2, label=label.astype(np.uint8), quality=quality.astype(np.float32),
                 free=free, antipodal=antipodal, widths=widths, sampled=len(idx))

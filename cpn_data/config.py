@@ -38,12 +38,21 @@ class ObjectsConfig:
 
 
 @dataclass(frozen=True)
+class GripperConfig:
+    # The hand opens to min(width + margin, MAX_WIDTH) before closing, in the object labels and the scene
+    # labels alike (m); 0.02 as the paper's code (its detector opens the hand this way).
+    width_margin: float = 0.02
+
+    def __post_init__(self):
+        _nonnegative(self, "gripper", "width_margin")
+
+
+@dataclass(frozen=True)
 class LabelsConfig:
     max_edge: float = 0.004  # subdivision: maximum edge length (m)
     max_pairs: int = 1500  # contact pairs sampled per object (vertices drawn by surface area)
     friction: float = 0.3  # Coulomb friction coefficient; cone half-angle atan(0.3) = 16.7 deg
     approach_angles: int = 64  # approach directions tested around each grasp vector, over 2*pi
-    width_margin: float = 0.01  # the hand opens to width + margin (capped at the max width) before closing (m)
     ray_length: float = 0.1  # opposite-contact search length (m); pairs wider than the gripper are negatives
     ray_offset: float = 1e-4  # rays start this far inside the surface (m)
     png: bool = True  # write labels/<object>.png
@@ -51,7 +60,6 @@ class LabelsConfig:
     def __post_init__(self):
         _positive(self, "labels", "max_edge", "max_pairs", "friction", "approach_angles",
                   "ray_length", "ray_offset")
-        _nonnegative(self, "labels", "width_margin")
 
 
 @dataclass(frozen=True)
@@ -256,6 +264,7 @@ class EvalConfig:
 @dataclass(frozen=True)
 class Config:
     objects: ObjectsConfig = field(default_factory=ObjectsConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
     labels: LabelsConfig = field(default_factory=LabelsConfig)
     tsdf: TsdfConfig = field(default_factory=TsdfConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -316,11 +325,17 @@ def _coerce(value, hint, key: str):
     raise ConfigError(f"{key}: unsupported type {hint}")  # pragma: no cover
 
 
+# Keys that moved: old name -> new name (named in the error for an old config file).
+MOVED_KEYS = {"labels.width_margin": "gripper.width_margin"}
+
+
 def _build(cls, data: dict, prefix: str):
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for key, value in data.items():
         full = f"{prefix}{key}"
+        if full in MOVED_KEYS:
+            raise ConfigError(f"'{full}' is now '{MOVED_KEYS[full]}'")
         if key not in hints:
             raise ConfigError(f"unknown key '{full}'")
         hint = hints[key]

@@ -27,7 +27,7 @@ def label_object(spec: ObjectSpec, cfg, rng: np.random.Generator) -> ObjectLabel
     check_mesh(mesh, spec.source, cfg.objects.mm_extent, cfg.objects.min_extent)
     solid, report = repair(mesh, spec.source)
     mesh = subdivide(solid, cfg.labels.max_edge)
-    pairs = label_pairs(mesh, cfg.labels, rng)
+    pairs = label_pairs(mesh, cfg.labels, rng, cfg.gripper.width_margin)
     free = pairs["free"]
     stats = dict(report, vertices=int(len(mesh.vertices)), faces=int(len(mesh.faces)),
                  sampled=int(pairs["sampled"]), pairs=int(len(pairs["p1"])),
@@ -40,7 +40,8 @@ def label_object(spec: ObjectSpec, cfg, rng: np.random.Generator) -> ObjectLabel
         p1=pairs["p1"], p2=pairs["p2"], n1=pairs["n1"], n2=pairs["n2"], label=pairs["label"],
         quality=pairs["quality"], free_angles=free.sum(axis=1).astype(np.uint8),
         free_mask=np.packbits(free, axis=1),
-        config={"objects": dataclasses.asdict(cfg.objects), "labels": dataclasses.asdict(cfg.labels)},
+        config={"objects": dataclasses.asdict(cfg.objects), "gripper": dataclasses.asdict(cfg.gripper),
+                "labels": dataclasses.asdict(cfg.labels)},
         stats=stats)
 
 

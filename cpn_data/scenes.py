@@ -274,7 +274,7 @@ def make_scene(job: SceneJob, index: int) -> tuple[SceneData, dict]:
     timing["fuse"] = time.perf_counter() - t
     t = time.perf_counter()
     grid = Grid.from_config(cfg.tsdf)
-    pairs = label_scene(objects, tsdf_clean, grid, scene_tray(cfg), sc, cfg.labels.width_margin, rng)
+    pairs = label_scene(objects, tsdf_clean, grid, scene_tray(cfg), sc, cfg.gripper.width_margin, rng)
     timing["label"] = time.perf_counter() - t
     pos, neg = pairs["pos"], pairs["neg"]
     if len(pos) < sc.min_pairs or len(neg) < sc.min_pairs:

@@ -3,17 +3,18 @@ import numpy as np
 import pytest
 
 from cpn_data.antipodal import antipodal_quality, free_approaches, label_pairs
-from cpn_data.config import LabelsConfig
+from cpn_data.config import GripperConfig, LabelsConfig
 from cpn_data.geometry import normalize
 from cpn_data.mesh import repair, subdivide
 from tests import meshes
 
 CFG = LabelsConfig(max_pairs=600)
+GRIPPER = GripperConfig()
 
 
 def _label(mesh, seed=0):
     solid, _ = repair(mesh, "test")
-    return label_pairs(subdivide(solid, CFG.max_edge), CFG, np.random.default_rng(seed))
+    return label_pairs(subdivide(solid, CFG.max_edge), CFG, np.random.default_rng(seed), GRIPPER.width_margin)
 
 
 def test_small_sphere_is_graspable_everywhere():

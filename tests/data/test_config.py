@@ -26,6 +26,19 @@ def test_unknown_key_names_file_and_key(tmp_path):
         load_config(p)
 
 
+def test_moved_key_names_its_new_name(tmp_path):
+    p = tmp_path / "old.toml"
+    p.write_text("[labels]\nwidth_margin = 0.01\n")
+    with pytest.raises(ConfigError, match=r"'labels.width_margin' is now 'gripper.width_margin'"):
+        load_config(p)
+
+
+def test_one_opening_margin_for_labels_and_detection():
+    for name in ("default.toml", "paper.toml"):
+        cfg = load_config(PROJECT_ROOT / "configs" / name)
+        assert cfg.gripper.width_margin == 0.02 == cfg.detect.width_margin
+
+
 def test_wrong_type_and_bad_value(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_text('[labels]\nmax_pairs = "many"\n')

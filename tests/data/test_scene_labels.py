@@ -105,7 +105,7 @@ def two_box_scene():
         K_cam, extrinsics, _, depth = render_views(cfg, world, np.random.default_rng(0))
     _, tsdf_clean = fuse(cfg, K_cam, extrinsics, depth, depth)
     grid = Grid.from_config(cfg.tsdf)
-    out = label_scene(objects, tsdf_clean, grid, tray, cfg.scene, cfg.labels.width_margin, np.random.default_rng(1))
+    out = label_scene(objects, tsdf_clean, grid, tray, cfg.scene, cfg.gripper.width_margin, np.random.default_rng(1))
     return cfg, objects, out
 
 
@@ -138,7 +138,7 @@ def test_label_scene_free_approaches_are_above_and_clear_of_the_other_box(two_bo
     assert free[0] and (z[free, 2] <= 1e-9).all()  # straight down is free; none from below
     assert free.sum() < K // 2  # tilting towards box B collides
     frames = grasp_frames(np.repeat(wp["p1"][1:2], K, 0), np.repeat(wp["p2"][1:2], K, 0), z)
-    boxes = gripper.hand_boxes(min(0.05 + cfg.labels.width_margin, gripper.MAX_WIDTH))
+    boxes = gripper.hand_boxes(min(0.05 + cfg.gripper.width_margin, gripper.MAX_WIDTH))
     b_points = objects[1].world_vertices()
     for k in np.flatnonzero(free):  # exact check against B's mesh and the table
         local = transform_points(invert_transform(frames[k]), b_points)

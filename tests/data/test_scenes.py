@@ -107,7 +107,7 @@ def test_saved_positives_lie_on_the_clean_surface_and_have_a_free_approach(cfg, 
             owners.append(int(np.argmin(d)))
         rng = np.random.default_rng(0)
         for m in rng.choice(len(pos), size=min(12, len(pos)), replace=False):
-            free = _exact_free(objects, owners[m], pos[m, 0], pos[m, 1], tray, cfg.labels.width_margin)
+            free = _exact_free(objects, owners[m], pos[m, 0], pos[m, 1], tray, cfg.gripper.width_margin)
             assert free, f"scene {k}: positive {m} has no collision-free approach"
 
 

@@ -173,43 +173,22 @@ def mismatched_pairs(rng: np.random.Generator, p1, g, n1, pool, pool_normals, co
 # ------------------------------------------------------------------ the whole scene
 
 
-def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, tray, scene_cfg, width_margin: float,
-                rng: np.random.Generator) -> dict:
-    """Positive and negative pairs of a settled scene.
+def scene_free(objects: list[SceneObject], cat: dict, owner: np.ndarray, idx: np.ndarray, tray, scene_cfg,
+               width_margin: float, K: int) -> np.ndarray:
+    """(len(idx), K) bool: approach k of pair idx[i] is free on its object, not from below, and clear of the scene.
 
-    objects: the settled objects; tsdf_clean: (nx, ny, nz) noise-free TSDF on
-    ``grid``; tray: the :class:`cpn_data.simulation.Tray` (or None);
-    width_margin: the hand opens to min(width + margin, MAX_WIDTH).
-    Returns pos (P, 2, 3), neg (Q, 2, 3) float64 world pairs (p1, p2), the
-    positives' free approach masks ``pos_free`` (P, K) bool, and ``stats``.
+    cat: the objects' world pairs concatenated (:func:`world_pairs`); owner: (M,) object of each pair.
     """
-    if not objects:
-        raise ValueError("label_scene: no objects")
-    ks = {o.labels.approach_angles for o in objects}
-    if len(ks) != 1:
-        raise ValueError(f"label_scene: objects labelled with different approach_angles {sorted(ks)}")
-    K = ks.pop()
-    parts = [world_pairs(o) for o in objects]
-    cat = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    owner = np.concatenate([np.full(len(p["p1"]), i) for i, p in enumerate(parts)])
-    p1, p2 = cat["p1"], cat["p2"]
-    visible = (surface_mask(tsdf_clean, grid, p1, scene_cfg.surface_threshold)
-               & surface_mask(tsdf_clean, grid, p2, scene_cfg.surface_threshold))
-    graspable = cat["label"] & cat["free"].any(axis=1)
-    cand = np.flatnonzero(visible & graspable)
-
-    # scene check of the candidates' approaches
-    c = 0.5 * (p1[cand] + p2[cand])
-    g = normalize(p2[cand] - p1[cand])
-    e1, e2 = cat["e1"][cand], cat["e2"][cand]
-    widths = np.linalg.norm(p2[cand] - p1[cand], axis=1)
-    openings = np.minimum(widths + width_margin, gripper.MAX_WIDTH)
+    p1, p2 = cat["p1"][idx], cat["p2"][idx]
+    c = 0.5 * (p1 + p2)
+    g = normalize(p2 - p1)
+    e1, e2 = cat["e1"][idx], cat["e2"][idx]
+    openings = np.minimum(np.linalg.norm(p2 - p1, axis=1) + width_margin, gripper.MAX_WIDTH)
     t = 2 * np.pi * np.arange(K) / K
     approach_z = np.cos(t)[None] * e1[:, 2:3] + np.sin(t)[None] * e2[:, 2:3]
-    free = cat["free"][cand] & (approach_z <= APPROACH_MAX_Z)
+    free = cat["free"][idx] & (approach_z <= APPROACH_MAX_Z)
     spacing = scene_cfg.hand_spacing
-    margin = spacing / np.sqrt(3.0)  # every face point lies this close to a vertex of the split mesh
-    sweep = HandSweep(K, margin)
+    sweep = HandSweep(K, spacing / np.sqrt(3.0))  # every face point lies this close to a vertex of the split mesh
     free &= ~table_collisions(c, g, e1, e2, openings, K)
     # cheapest first; only pairs with an angle still free go on to the next obstacle
     obstacles = [o.obstacle_points(spacing) for o in objects]
@@ -218,9 +197,20 @@ def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, 
     for points, point_owner in stages:
         live = np.flatnonzero(free.any(axis=1))
         free[live] &= ~sweep.collisions(c[live], g[live], e1[live], e2[live], openings[live], points,
-                                        owner[cand][live], point_owner)
-    ok = free.any(axis=1)
-    pos_idx, collide_idx = cand[ok], cand[~ok]
+                                        owner[idx][live], point_owner)
+    return free
+
+
+def _pairs_in_view(objects, cat, owner, visible, graspable, free, grid, scene_cfg, rng) -> dict:
+    """Positives and negatives among the pairs ``visible`` (M,) bool in one clean TSDF.
+
+    graspable: (M,) bool, labelled 1 with a free angle on the object; free: (M, K) bool scene-free approaches
+    (:func:`scene_free`, for every graspable pair visible in some volume).
+    """
+    p1, p2 = cat["p1"], cat["p2"]
+    cand = visible & graspable
+    ok = cand & free.any(axis=1)
+    pos_idx, collide_idx = np.flatnonzero(ok), np.flatnonzero(cand & ~ok)
     label_neg_idx = np.flatnonzero(visible & ~graspable)
 
     # mismatched negatives from the positives
@@ -235,7 +225,50 @@ def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, 
     neg_idx = np.concatenate([collide_idx, label_neg_idx])
     pos = np.stack([p1[pos_idx], p2[pos_idx]], axis=1)
     neg = np.concatenate([np.stack([p1[neg_idx], p2[neg_idx]], axis=1), np.stack([m1, m2], axis=1).reshape(-1, 2, 3)])
-    stats = dict(pairs=int(len(p1)), visible=int(visible.sum()), candidates=int(len(cand)),
+    stats = dict(pairs=int(len(p1)), visible=int(visible.sum()), candidates=int(cand.sum()),
                  positives=int(len(pos_idx)), neg_collision=int(len(collide_idx)),
-                 neg_label=int(len(label_neg_idx)), neg_mismatch=int(len(m1)), hand_margin=round(float(margin), 5))
-    return dict(pos=pos, neg=neg, pos_free=free[ok], pos_owner=owner[pos_idx], stats=stats)
+                 neg_label=int(len(label_neg_idx)), neg_mismatch=int(len(m1)))
+    return dict(pos=pos, neg=neg, pos_free=free[pos_idx], pos_owner=owner[pos_idx], stats=stats)
+
+
+def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, tray, scene_cfg, width_margin: float,
+                rng: np.random.Generator, clean_views: dict | None = None) -> dict:
+    """Positive and negative pairs of a settled scene.
+
+    objects: the settled objects; tsdf_clean: (nx, ny, nz) noise-free TSDF of
+    all views on ``grid``; tray: the :class:`cpn_data.simulation.Tray` (or None);
+    width_margin: the hand opens to min(width + margin, MAX_WIDTH);
+    clean_views: {n: (nx, ny, nz) noise-free TSDF of the first n views}.
+    Returns pos (P, 2, 3), neg (Q, 2, 3) float64 world pairs (p1, p2), the
+    positives' free approach masks ``pos_free`` (P, K) bool, ``pos_owner``
+    and ``stats``, all filtered by ``tsdf_clean``; and ``views``: {n: the same
+    keys, filtered by clean_views[n]}. The hand check does not depend on the
+    views: it runs once, on every graspable pair visible in some volume.
+    """
+    if not objects:
+        raise ValueError("label_scene: no objects")
+    ks = {o.labels.approach_angles for o in objects}
+    if len(ks) != 1:
+        raise ValueError(f"label_scene: objects labelled with different approach_angles {sorted(ks)}")
+    K = ks.pop()
+    parts = [world_pairs(o) for o in objects]
+    cat = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    owner = np.concatenate([np.full(len(p["p1"]), i) for i, p in enumerate(parts)])
+    clean_views = dict(clean_views or {})
+
+    def visible_in(volume):
+        return (surface_mask(volume, grid, cat["p1"], scene_cfg.surface_threshold)
+                & surface_mask(volume, grid, cat["p2"], scene_cfg.surface_threshold))
+
+    same = {n for n, vol in clean_views.items() if np.array_equal(vol, tsdf_clean)}  # all the views: reuse
+    visible = {None: visible_in(tsdf_clean)} | {n: visible_in(v) for n, v in clean_views.items() if n not in same}
+    graspable = cat["label"] & cat["free"].any(axis=1)
+    check = np.flatnonzero(np.logical_or.reduce(list(visible.values())) & graspable)
+    free = np.zeros((len(owner), K), dtype=bool)
+    free[check] = scene_free(objects, cat, owner, check, tray, scene_cfg, width_margin, K)
+    out = {key: _pairs_in_view(objects, cat, owner, vis, graspable, free, grid, scene_cfg, rng)
+           for key, vis in visible.items()}
+    result = out.pop(None)
+    result["stats"]["hand_margin"] = round(float(scene_cfg.hand_spacing / np.sqrt(3.0)), 5)
+    result["views"] = {n: out.get(n, dict(result)) for n in sorted(clean_views)}
+    return result

@@ -8,9 +8,12 @@ One batch item per scene, ``OUT/scenes/scene_NNNNNN.h5`` (DESIGN.md section 4):
 2. render ``scene.views`` clean depth images from a spherical cap of cameras;
 3. noise: the Kinect model of :mod:`cpn_data.noise`;
 4. fuse: ``tsdf/<n>`` after the first n noisy views (``scene.save_views``),
-   ``tsdf_clean`` from all clean views (both raw, not smoothed);
-5. label: :func:`cpn_data.scene_labels.label_scene`; pairs are stored in
-   continuous voxel coordinates.
+   ``tsdf_clean`` from all clean views (both raw, not smoothed), and the clean
+   TSDF of the first n views for the labels of ``tsdf/<n>``;
+5. label: :func:`cpn_data.scene_labels.label_scene`: ``pairs/pos|neg`` filtered
+   by ``tsdf_clean``, ``pairs/<n>/pos|neg`` by the clean TSDF of the same n
+   views (a contact the first n views never saw is in neither set of tsdf/<n>);
+   pairs are stored in continuous voxel coordinates.
 
 Item k uses ``numpy.random.default_rng([seed, k])`` (retry a: ``[seed, k, a]``),
 so shards and workers make identical files. Convex collision shapes are cached
@@ -205,17 +208,20 @@ def saved_view_counts(cfg) -> list[int]:
     return counts or [cfg.scene.views]
 
 
-def fuse(cfg, K, extrinsics, clean: np.ndarray, noisy: np.ndarray) -> tuple[dict, np.ndarray]:
-    """({n: (nx, ny, nz) TSDF of the first n noisy views}, (nx, ny, nz) TSDF of all clean views)."""
+def fuse(cfg, K, extrinsics, clean: np.ndarray, noisy: np.ndarray) -> tuple[dict, np.ndarray, dict]:
+    """Fused volumes, each (nx, ny, nz): ({n: TSDF of the first n noisy views}, TSDF of all clean views,
+    {n: TSDF of the first n clean views}); a clean n that is all the views is the all-views array itself."""
     save = set(saved_view_counts(cfg))
     vol_noisy, vol_clean = TSDFVolume.from_config(cfg.tsdf), TSDFVolume.from_config(cfg.tsdf)
-    tsdf = {}
+    tsdf, clean_views = {}, {}
     for v, T in enumerate(extrinsics):
         vol_noisy.integrate(noisy[v], K, T)
         vol_clean.integrate(clean[v], K, T)
         if v + 1 in save:
             tsdf[v + 1] = vol_noisy.values()
-    return tsdf, vol_clean.values()
+            clean_views[v + 1] = vol_clean.values()
+    tsdf_clean = clean_views.get(len(extrinsics))
+    return tsdf, vol_clean.values() if tsdf_clean is None else tsdf_clean, clean_views
 
 
 # ---------------------------------------------------------------------- one scene
@@ -270,23 +276,28 @@ def make_scene(job: SceneJob, index: int) -> tuple[SceneData, dict]:
     noisy = add_noise(clean, K, rng)
     timing["noise"] = time.perf_counter() - t
     t = time.perf_counter()
-    tsdf, tsdf_clean = fuse(cfg, K, extrinsics, clean, noisy)
+    tsdf, tsdf_clean, clean_views = fuse(cfg, K, extrinsics, clean, noisy)
     timing["fuse"] = time.perf_counter() - t
     t = time.perf_counter()
     grid = Grid.from_config(cfg.tsdf)
-    pairs = label_scene(objects, tsdf_clean, grid, scene_tray(cfg), sc, cfg.gripper.width_margin, rng)
+    pairs = label_scene(objects, tsdf_clean, grid, scene_tray(cfg), sc, cfg.gripper.width_margin, rng, clean_views)
     timing["label"] = time.perf_counter() - t
     pos, neg = pairs["pos"], pairs["neg"]
-    if len(pos) < sc.min_pairs or len(neg) < sc.min_pairs:
-        raise SceneSkipped(f"{len(pos)} positives and {len(neg)} negatives, fewer than scene.min_pairs = "
-                           f"{sc.min_pairs} (visible pairs: {pairs['stats']['visible']})")
+    for name, p in [("all views", pairs)] + [(f"tsdf/{n}", v) for n, v in pairs["views"].items()]:
+        if len(p["pos"]) < sc.min_pairs or len(p["neg"]) < sc.min_pairs:
+            raise SceneSkipped(f"{name}: {len(p['pos'])} positives and {len(p['neg'])} negatives, fewer than "
+                               f"scene.min_pairs = {sc.min_pairs} (visible pairs: {p['stats']['visible']})")
+    by_views = {n: [int(len(v["pos"])), int(len(v["neg"]))] for n, v in pairs["views"].items()}
     record = dict(info, objects=len(objects), attempts=len(retries) + 1, retries=retries, pos=int(len(pos)),
-                  neg=int(len(neg)), label_stats=pairs["stats"], timing={k: round(v, 3) for k, v in timing.items()})
+                  neg=int(len(neg)), pairs_by_views=by_views, label_stats=pairs["stats"],
+                  timing={k: round(v, 3) for k, v in timing.items()})
     data = SceneData(
         voxel_size=grid.voxel_size, origin=np.asarray(grid.origin), truncation=cfg.tsdf.truncation,
         seed=job.seed, num_objects=len(objects), tsdf=tsdf, tsdf_clean=tsdf_clean,
         names=[o.labels.object for o in objects], poses=np.stack([o.T_world_obj for o in objects]),
         scales=np.array([o.scale for o in objects]), pos=grid.world_to_voxel(pos), neg=grid.world_to_voxel(neg),
+        pairs_by_views={n: (grid.world_to_voxel(v["pos"]), grid.world_to_voxel(v["neg"]))
+                        for n, v in pairs["views"].items()},
         intrinsics=K, extrinsics=extrinsics,
         depth_clean=clean if sc.save_depth else None, depth_noisy=noisy if sc.save_depth else None,
         config=cfg.to_dict(),
@@ -318,6 +329,15 @@ def _note_summary(path: Path, **keys) -> None:
         summary = read_summary(path)
         summary.update(keys)
         write_text_atomic(path, json.dumps(summary, indent=1, sort_keys=True))
+
+
+def _pairs_by_views(records: list[dict]) -> dict:
+    """{n: [positives, negatives]} summed over the scene records (records of older files have none)."""
+    total = {}
+    for r in records:
+        for n, (p, q) in r.get("pairs_by_views", {}).items():
+            total[n] = [total.get(n, [0, 0])[0] + p, total.get(n, [0, 0])[1] + q]
+    return dict(sorted(total.items(), key=lambda kv: int(kv[0])))
 
 
 def make_scenes(cfg, objects, labels_dir, out, num_scenes: int, workers: int = 1, shard: tuple[int, int] = (0, 1),
@@ -365,6 +385,7 @@ def make_scenes(cfg, objects, labels_dir, out, num_scenes: int, workers: int = 1
         "failed": {r["name"]: r["reason"] for r in records if r["status"] == "failed"},
         "missing_labels": missing if len(missing) <= MAX_LISTED else
         missing[:MAX_LISTED] + [f"... {len(missing) - MAX_LISTED} more in summary.json"], "positives": sum(r["pos"] for r in done), "negatives": sum(r["neg"] for r in done),
+        "pairs_by_views": _pairs_by_views(done),
         "removed_objects": sum(len(r["removed"]) for r in done), "seconds": round(elapsed, 2),
         "scenes_per_minute": round(60 * len(done) / elapsed, 2) if done else 0.0, "phase_seconds": phases,
     }

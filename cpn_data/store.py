@@ -22,7 +22,10 @@ import numpy as np
 from cpn_data.errors import InputError
 
 LABELS_FORMAT = 1
-SCENE_FORMAT = 1
+# Scene files: 2 adds pairs/<n>/pos|neg, the pairs of tsdf/<n> (filtered by the clean TSDF of those n
+# views); version 1 files (pairs/pos|neg only) are still read.
+SCENE_FORMAT = 2
+SCENE_FORMATS_READ = (1, 2)
 _GZIP = dict(compression="gzip", compression_opts=4, shuffle=True)
 
 
@@ -156,8 +159,10 @@ class SceneData:
     tsdf: {n_views: (nx, ny, nz) float} noisy fusions; tsdf_clean: (nx, ny, nz).
     origin (3,) world position of the grid's min corner, voxel_size and
     truncation in metres. names (K,), poses (K, 4, 4) object-to-world, scales (K,).
-    pos, neg: (P, 2, 3) contact pairs (p1, p2) in continuous voxel coordinates.
-    intrinsics (3, 3); extrinsics (V, 4, 4) world-to-camera.
+    pos, neg: (P, 2, 3) contact pairs (p1, p2) in continuous voxel coordinates,
+    filtered by tsdf_clean (all views); pairs_by_views: {n: (pos, neg)} the
+    pairs of tsdf[n], filtered by the clean TSDF of the same n views (empty
+    for a version 1 file). intrinsics (3, 3); extrinsics (V, 4, 4) world-to-camera.
     depth_clean, depth_noisy: optional (V, H, W) metric depth, 0 = missing.
     """
 
@@ -179,6 +184,7 @@ class SceneData:
     depth_noisy: np.ndarray | None = None
     config: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
+    pairs_by_views: dict = field(default_factory=dict)
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -206,6 +212,14 @@ def write_scene(path: Path, sc: SceneData) -> None:
         g = f.create_group("pairs")
         _put(g, "pos", np.asarray(sc.pos).reshape(-1, 2, 3), "f4")
         _put(g, "neg", np.asarray(sc.neg).reshape(-1, 2, 3), "f4")
+        for n in sorted(sc.pairs_by_views):
+            sub = g.create_group(str(int(n)))
+            for key, pairs in zip(("pos", "neg"), sc.pairs_by_views[n]):
+                pairs = np.asarray(pairs, dtype=np.float32).reshape(-1, 2, 3)
+                if np.array_equal(pairs, g[key][()]):
+                    sub[key] = g[key]  # the all-views set (n is every view): a hard link, stored once
+                else:
+                    _put(sub, key, pairs, "f4")
         g = f.create_group("cameras")
         _put(g, "intrinsics", sc.intrinsics, "f4")
         _put(g, "extrinsics", np.asarray(sc.extrinsics).reshape(-1, 4, 4), "f4")
@@ -216,8 +230,15 @@ def write_scene(path: Path, sc: SceneData) -> None:
 
 
 def _check_scene_version(f, path) -> None:
-    if int(f.attrs.get("format_version", -1)) != SCENE_FORMAT:
-        raise InputError(f"{path}: scene format_version {f.attrs.get('format_version')} is not {SCENE_FORMAT}")
+    if int(f.attrs.get("format_version", -1)) not in SCENE_FORMATS_READ:
+        raise InputError(f"{path}: scene format_version {f.attrs.get('format_version')} is not one of "
+                         f"{list(SCENE_FORMATS_READ)}")
+
+
+def _view_pairs(f) -> dict:
+    """{n: (pos, neg)} of the pairs/<n> groups (none in a version 1 file)."""
+    g = f["pairs"]
+    return {int(k): (g[k]["pos"][()], g[k]["neg"][()]) for k in g if isinstance(g[k], h5py.Group)}
 
 
 def read_scene(path: Path, depth: bool = False) -> SceneData:
@@ -237,6 +258,7 @@ def read_scene(path: Path, depth: bool = False) -> SceneData:
             depth_clean=f["depth/clean"][()].astype(np.float32) if has_depth else None,
             depth_noisy=f["depth/noisy"][()].astype(np.float32) if has_depth else None,
             config=json.loads(f.attrs.get("config", "{}")), stats=json.loads(f.attrs.get("stats", "{}")),
+            pairs_by_views=_view_pairs(f),
         )
 
 
@@ -250,11 +272,15 @@ def scene_volume_keys(path: Path) -> list[int]:
 def read_scene_volume(path: Path, n: int | str) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """One training sample of a scene: (tsdf (nx, ny, nz) float32, pos (P, 2, 3), neg (Q, 2, 3), grid).
 
-    ``n`` is a view count or ``"clean"``; grid holds origin, voxel_size, truncation.
+    ``n`` is a view count or ``"clean"``; the pairs are those of that volume
+    (``pairs/<n>``; ``pairs/pos|neg`` for ``"clean"`` and in version 1 files).
+    grid holds origin, voxel_size, truncation.
     """
     with _open(path, "scene") as f:
         _check_scene_version(f, path)
-        vol = f["tsdf_clean"] if str(n) == "clean" else f["tsdf"][str(int(n))]
+        key = "clean" if str(n) == "clean" else str(int(n))
+        vol = f["tsdf_clean"] if key == "clean" else f["tsdf"][key]
+        pairs = f["pairs"][key] if key in f["pairs"] else f["pairs"]
         grid = dict(origin=np.asarray(f.attrs["origin"]), voxel_size=float(f.attrs["voxel_size"]),
                     truncation=float(f.attrs["truncation"]))
-        return vol[()].astype(np.float32), f["pairs/pos"][()], f["pairs/neg"][()], grid
+        return vol[()].astype(np.float32), pairs["pos"][()], pairs["neg"][()], grid

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from cpn_data import gripper
+from cpn_data import camera, gripper
 from cpn_data.config import load_config, override
 from cpn_data.geometry import approach_basis, grasp_frames, invert_transform, make_transform, normalize, \
     random_rotation, transform_points
@@ -103,7 +103,7 @@ def two_box_scene():
         for o in objects:
             world.add_object(o.labels.object, o.labels.vertices, o.labels.faces, None, o.T_world_obj, 0.0, np.zeros(3))
         K_cam, extrinsics, _, depth = render_views(cfg, world, np.random.default_rng(0))
-    _, tsdf_clean = fuse(cfg, K_cam, extrinsics, depth, depth)
+    _, tsdf_clean, _ = fuse(cfg, K_cam, extrinsics, depth, depth)
     grid = Grid.from_config(cfg.tsdf)
     out = label_scene(objects, tsdf_clean, grid, tray, cfg.scene, cfg.gripper.width_margin, np.random.default_rng(1))
     return cfg, objects, out
@@ -143,3 +143,44 @@ def test_label_scene_free_approaches_are_above_and_clear_of_the_other_box(two_bo
     for k in np.flatnonzero(free):  # exact check against B's mesh and the table
         local = transform_points(invert_transform(frames[k]), b_points)
         assert not gripper.points_in_boxes(local, boxes).any()
+
+
+def test_each_volume_gets_the_pairs_its_own_views_saw():
+    """Views 1-2 look from -x, views 3-6 from +x: the +x half of a box is seen only from view 3 on."""
+    cfg = override(load_config(), **{"scene.views": 6, "scene.save_views": [2, 4, 6]})
+    tray = scene_tray(cfg)
+    cx, cy = tray.centre
+    h = 0.025
+    rng = np.random.default_rng(3)
+    mesh = trimesh.creation.box([2 * h] * 3)
+    p1, _ = trimesh.sample.sample_surface(mesh, 300, seed=rng)  # random contacts all over the box
+    p2, _ = trimesh.sample.sample_surface(mesh, 300, seed=rng)
+    pairs = [(a, b, (0, 0, 1), (0, 0, 1)) for a, b in zip(p1, p2) if 0.01 < np.linalg.norm(b - a) < 0.07]
+    lab = box_labels("a", [2 * h] * 3, pairs, labels=rng.integers(0, 2, size=len(pairs)))
+    objects = [SceneObject(lab, make_transform(np.eye(3), [cx, cy, h]))]
+    eyes = [(-0.5, 0.0, 0.4), (-0.45, 0.1, 0.45), (0.5, 0.0, 0.4), (0.45, -0.1, 0.45), (0.4, 0.2, 0.5), (0.5, 0.1, 0.3)]
+    extrinsics = np.stack([camera.look_at(np.array([cx, cy, 0.0]) + e, [cx, cy, h]) for e in eyes])
+    K_cam = camera.intrinsics_from_fov(cfg.scene.width, cfg.scene.height, cfg.scene.fov_y)
+    with World() as world:
+        world.add_tray(tray)
+        world.add_table()
+        world.add_object("a", lab.vertices, lab.faces, None, objects[0].T_world_obj, 0.0, np.zeros(3))
+        depth = np.stack([camera.render(world.client, K_cam, T, cfg.scene.width, cfg.scene.height)[1]
+                          for T in extrinsics])
+    _, tsdf_clean, clean_views = fuse(cfg, K_cam, extrinsics, depth, depth)
+    assert sorted(clean_views) == [2, 4, 6] and clean_views[6] is tsdf_clean
+    grid = Grid.from_config(cfg.tsdf)
+    out = label_scene(objects, tsdf_clean, grid, tray, cfg.scene, cfg.gripper.width_margin, np.random.default_rng(1),
+                      clean_views)
+    views = out["views"]
+    seen = {n: views[n]["stats"]["visible"] for n in views}
+    assert 0 < seen[2] < seen[4] <= seen[6] == out["stats"]["visible"]  # the far side appears from view 3 on
+    assert len(views[2]["pos"]) + len(views[2]["neg"]) < len(views[6]["pos"]) + len(views[6]["neg"])
+    np.testing.assert_array_equal(views[6]["pos"], out["pos"])  # all the views: the all-views set
+    for n, v in views.items():  # every pair of tsdf/<n> lies on the surface of the clean TSDF of those n views
+        ends = np.concatenate([v["pos"], v["neg"]]).reshape(-1, 3)
+        assert len(ends) and surface_mask(clean_views[n], grid, ends, cfg.scene.surface_threshold).all()
+    # the all-views pairs include contacts the first two views never saw (the old labels of tsdf/2)
+    all_ends = np.concatenate([out["pos"], out["neg"]]).reshape(-1, 3)
+    unseen = all_ends[~surface_mask(clean_views[2], grid, all_ends, cfg.scene.surface_threshold)]
+    assert len(unseen) > 100 and np.mean(unseen[:, 0] > cx) > 0.6  # mostly on the far (+x) side (75 %)

@@ -1,9 +1,11 @@
 """HDF5 store round trips."""
+import h5py
 import numpy as np
 import pytest
 
 from cpn_data.errors import InputError
-from cpn_data.store import ObjectLabels, SceneData, read_labels, read_scene, write_labels, write_scene
+from cpn_data.store import ObjectLabels, SceneData, read_labels, read_scene, read_scene_volume, write_labels, \
+    write_scene
 
 
 def _labels(rng):
@@ -39,6 +41,38 @@ def test_scene_round_trip(tmp_path):
     assert back.names == ["a", "b"] and list(back.tsdf) == [6] and back.shape == (4, 5, 6)
     np.testing.assert_allclose(back.tsdf[6], sc.tsdf[6], atol=1e-3)  # stored as float16
     np.testing.assert_allclose(back.pos, sc.pos.astype(np.float32))
+
+
+def _scene(rng, by_views: bool) -> SceneData:
+    pos, neg = rng.random((5, 2, 3)), rng.random((6, 2, 3))
+    return SceneData(voxel_size=0.003, origin=np.zeros(3), truncation=0.005, seed=1, num_objects=2,
+                     tsdf={2: rng.random((4, 5, 6)), 6: rng.random((4, 5, 6))}, tsdf_clean=rng.random((4, 5, 6)),
+                     names=["a", "b"], poses=np.tile(np.eye(4), (2, 1, 1)), scales=np.ones(2), pos=pos, neg=neg,
+                     intrinsics=np.eye(3), extrinsics=np.tile(np.eye(4), (6, 1, 1)),
+                     pairs_by_views={2: (pos[:2], neg[3:]), 6: (pos, neg)} if by_views else {})
+
+
+def test_per_volume_pairs_round_trip_and_old_files_fall_back(tmp_path):
+    rng = np.random.default_rng(1)
+    sc = _scene(rng, by_views=True)
+    write_scene(tmp_path / "s.h5", sc)
+    back = read_scene(tmp_path / "s.h5")
+    assert sorted(back.pairs_by_views) == [2, 6]
+    np.testing.assert_allclose(back.pairs_by_views[2][0], sc.pos[:2].astype(np.float32))
+    _, pos2, neg2, _ = read_scene_volume(tmp_path / "s.h5", 2)
+    assert len(pos2) == 2 and len(neg2) == 3  # tsdf/2 gets its own pairs
+    _, pos6, neg6, _ = read_scene_volume(tmp_path / "s.h5", 6)
+    _, pos_c, neg_c, _ = read_scene_volume(tmp_path / "s.h5", "clean")
+    assert len(pos6) == len(pos_c) == 5 and len(neg6) == len(neg_c) == 6
+    with h5py.File(tmp_path / "s.h5", "r") as f:  # the all-views set is stored once
+        assert f.attrs["format_version"] == 2 and f["pairs/6/pos"].id == f["pairs/pos"].id
+    # a version 1 file (no pairs/<n>): every volume falls back to the all-views pairs
+    write_scene(tmp_path / "old.h5", _scene(rng, by_views=False))
+    with h5py.File(tmp_path / "old.h5", "r+") as f:
+        f.attrs["format_version"] = 1
+    assert read_scene(tmp_path / "old.h5").pairs_by_views == {}
+    _, pos_old, neg_old, _ = read_scene_volume(tmp_path / "old.h5", 2)
+    assert len(pos_old) == 5 and len(neg_old) == 6
 
 
 def test_unreadable_files_name_the_file(tmp_path):

@@ -1,7 +1,8 @@
 """Training samples from scene files: one TSDF volume with P balanced contact pairs.
 
 Every ``tsdf/<n>`` volume of every ``scenes/*.h5`` file is a sample; its pairs
-are the scene's positives and negatives. Sample ``idx`` of epoch ``e`` draws its
+are the scene's positives and negatives for that volume (``pairs/<n>``: the
+contacts the first n views saw; ``pairs/pos|neg`` in a version 1 file). Sample ``idx`` of epoch ``e`` draws its
 pairs and augmentation from ``numpy.random.default_rng([seed, e, idx])``, so an
 epoch is the same whichever process or worker loads it, and a resumed run sees
 the same data as an uninterrupted one.

@@ -122,3 +122,26 @@ def test_dataloader_workers_give_the_same_batches(scenes):
     assert len(one) == len(two) == 3
     for a, b in zip(one, two):
         assert all(torch.equal(a[k], b[k]) for k in ("tsdf", "pairs", "labels", "index"))
+
+
+def test_each_volume_draws_the_pairs_of_its_own_view_count(tmp_path):
+    """A scene with pairs/<n>: tsdf/<n> samples only those; an old-style scene falls back to pairs/pos|neg."""
+    from dataclasses import replace
+
+    from cpn_data.store import write_scene
+
+    sc = make_scene(np.random.default_rng(7))
+    few, many = sorted(sc.tsdf)
+    per_view = replace(sc, pairs_by_views={few: (sc.pos[:3], sc.neg[:2]), many: (sc.pos, sc.neg)})
+    write_scene(tmp_path / "scenes" / "new.h5", per_view)
+    write_scene(tmp_path / "scenes" / "old.h5", sc)  # no pairs/<n>
+    files = scene_files(tmp_path)
+    ds = SceneVolumes(files, 64, augment=False)
+    by_item = {(f.stem, n): ds[i] for i, (f, n) in enumerate(ds.items)}
+    drawn = {tuple(p.ravel()) for p in by_item[("new", few)]["pairs"].numpy()}
+    allowed = {tuple(p.ravel()) for p in np.concatenate([sc.pos[:3], sc.neg[:2]]).astype(np.float32)}
+    assert drawn <= allowed and len(drawn) == 5  # all five pairs of tsdf/<few>, and nothing else
+    assert by_item[("new", few)]["labels"].sum() == 32  # still balanced
+    for key in (("new", many), ("old", few), ("old", many)):
+        drawn = {tuple(p.ravel()) for p in by_item[key]["pairs"].numpy()}
+        assert len(drawn) > 20 and drawn <= {tuple(p.ravel()) for p in np.concatenate([sc.pos, sc.neg])}

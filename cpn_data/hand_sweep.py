@@ -126,18 +126,22 @@ class HandSweep:
             return out
         flat = ci * N + ni
         rho = np.sqrt(R2.ravel()[flat])
-        rho_bin = (rho * f32(1.0 / RHO_BIN)).astype(np.int64)  # rho >= 0: truncation is floor
-        phi = np.arctan2(B.ravel()[flat], A.ravel()[flat]) * f32(self.phi_bins / (2 * np.pi))
-        phi_bin = np.floor(phi).astype(np.int64) % self.phi_bins  # floor: just below 0 is the last bin
-        y = Y.ravel()[flat].astype(np.float64)
-        words = np.zeros((len(ci), self.words), dtype=np.uint64)
-        for part in self.parts:
-            sel = np.flatnonzero(rho_bin < part.rho_bins)
-            if len(sel) == 0:
-                continue
-            interval = np.searchsorted(part.edges, y[sel] - part.side * openings[ci[sel]], side="right")
-            row = (interval * part.rho_bins + rho_bin[sel]) * self.phi_bins + phi_bin[sel]
-            words[sel] |= np.take(part.tables, row, axis=0)
+        palm, left, right = self.parts
+        rho_bin = np.minimum((rho * f32(1.0 / RHO_BIN)).astype(np.int64), palm.rho_bins - 1)  # rho >= 0: floor
+        phi_bin = np.floor(np.arctan2(B.ravel()[flat], A.ravel()[flat]) * f32(self.phi_bins / (2 * np.pi)))
+        phi_bin = phi_bin.astype(np.int64)
+        phi_bin[phi_bin < 0] += self.phi_bins  # floor, then wrap: just below 0 is the last bin
+        cell = rho_bin * self.phi_bins + phi_bin
+        y = Y.ravel()[flat]
+        words = np.take(palm.tables, palm.rows(y, cell), axis=0)  # the palm reaches every candidate
+        near = np.flatnonzero(rho_bin < left.rho_bins)  # within reach of the fingers
+        if len(near) < len(ci):
+            y, cell = y[near], cell[near]
+        opening = openings.astype(f32)[ci[near]]
+        for part in (left, right):
+            y_part = y - f32(part.side) * opening
+            inside = np.flatnonzero((y_part >= part.edges[0]) & (y_part < part.edges[-1]))  # in the finger's y range
+            words[near[inside]] |= np.take(part.tables, part.rows(y_part[inside], cell[inside]), axis=0)
         starts = np.flatnonzero(np.r_[True, ci[1:] != ci[:-1]])
         out[ci[starts]] = np.bitwise_or.reduceat(words, starts, axis=0)
         return out
@@ -158,6 +162,11 @@ class _PartTables:
     side: float
     rho_bins: int
     tables: np.ndarray
+
+    def rows(self, y: np.ndarray, cell: np.ndarray) -> np.ndarray:
+        """Table rows of points at y (part frame, m) in (rho, phi) cells ``rho_bin * PHI + phi_bin``."""
+        stride = len(self.tables) // (len(self.edges) + 1)  # R * PHI rows per interval
+        return np.searchsorted(self.edges, y, side="right") * stride + cell
 
 
 @lru_cache(maxsize=4)
@@ -186,5 +195,8 @@ def _sweep_tables(num_angles: int, margin: float) -> tuple[list[_PartTables], fl
         for i in range(1, len(edges)):  # interval i is [edges[i-1], edges[i])
             for b in np.flatnonzero((y_lo <= edges[i - 1]) & (y_hi >= edges[i])):
                 tables[i] |= per_box[b]
-        out.append(_PartTables(edges, float(gripper.PART_SIDE[p]), nr, tables.reshape(-1, tables.shape[-1])))
+        out.append(_PartTables(edges.astype(np.float32), float(gripper.PART_SIDE[p]), nr,
+                               tables.reshape(-1, tables.shape[-1])))
+    if part_rho[0] < max(part_rho) or part_rho[1] != part_rho[2]:
+        raise ValueError("HandSweep: expects the palm to reach farthest and the fingers alike")
     return out, max(part_rho), nphi

@@ -2,7 +2,9 @@
 
 1. Each object's pairs are moved to the world by its pose (``world = T_world_obj @ (scale * p)``).
 2. Surface filter: a pair is kept only when |clean TSDF| < ``scene.surface_threshold``
-   at both contacts (an occluded contact is not ground truth).
+   at both contacts (an occluded contact is not ground truth): the clean TSDF
+   of all views for the all-views set, and the clean TSDF of the first n views
+   for the pairs of ``tsdf/<n>``.
 3. Positive: graspable on its object (label 1) and, in the scene, at least one
    approach angle that was free on the object is free of the other objects, the
    tray and the table, and does not come from below (approach z > 0).

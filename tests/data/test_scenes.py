@@ -63,6 +63,11 @@ def test_scenes_are_written_with_the_documented_contents(cfg, reference):
         grid = Grid.from_config(cfg.tsdf)
         assert grid.contains(sc.pos.reshape(-1, 3)).all() and grid.contains(sc.neg.reshape(-1, 3)).all()
         assert sc.config["scene"]["views"] == 3 and sc.depth_clean is None
+        # every volume has its own pairs; those of all three views are the all-views set
+        assert sorted(sc.pairs_by_views) == [1, 3]
+        np.testing.assert_array_equal(sc.pairs_by_views[3][0], sc.pos)
+        assert cfg.scene.min_pairs <= len(sc.pairs_by_views[1][0]) <= len(sc.pos)
+        assert records[f"scene_{k:06d}"]["pairs_by_views"]["1"][0] == len(sc.pairs_by_views[1][0])
         assert records[f"scene_{k:06d}"]["timing"]["label"] > 0
 
 
@@ -76,7 +81,7 @@ def _exact_free(objects, i, p1, p2, tray, width_margin) -> list[int]:
     frames = grasp_frames(np.repeat(p1[None], k, 0), np.repeat(p2[None], k, 0), z)
     boxes = gripper.hand_boxes(min(np.linalg.norm(p2 - p1) + width_margin, gripper.MAX_WIDTH))
     corners = np.array([[b[ix, 0], b[iy, 1], b[iz, 2]] for b in boxes for ix in (0, 1) for iy in (0, 1)
-                        for iz in (0, 1)])  # (24, 3) TCP frame
+                        for iz in (0, 1)])  # (8 B, 3) TCP frame
     others = np.concatenate([o.world_vertices() for j, o in enumerate(objects) if j != i]
                             + [wall_points(tray, 0.003)])
     others = others[np.linalg.norm(others - 0.5 * (p1 + p2), axis=1) < 0.2]  # the hand reaches < 0.17 m

@@ -220,8 +220,8 @@ def fuse(cfg, K, extrinsics, clean: np.ndarray, noisy: np.ndarray) -> tuple[dict
         if v + 1 in save:
             tsdf[v + 1] = vol_noisy.values()
             clean_views[v + 1] = vol_clean.values()
-    tsdf_clean = clean_views.get(len(extrinsics))
-    return tsdf, vol_clean.values() if tsdf_clean is None else tsdf_clean, clean_views
+    everything = len(extrinsics)
+    return tsdf, clean_views[everything] if everything in clean_views else vol_clean.values(), clean_views
 
 
 # ---------------------------------------------------------------------- one scene
@@ -332,11 +332,12 @@ def _note_summary(path: Path, **keys) -> None:
 
 
 def _pairs_by_views(records: list[dict]) -> dict:
-    """{n: [positives, negatives]} summed over the scene records (records of older files have none)."""
+    """{"n": [positives, negatives]} summed over the scene records (records of older files have none)."""
     total = {}
     for r in records:
         for n, (p, q) in r.get("pairs_by_views", {}).items():
-            total[n] = [total.get(n, [0, 0])[0] + p, total.get(n, [0, 0])[1] + q]
+            pos, neg = total.get(str(n), (0, 0))
+            total[str(n)] = [pos + p, neg + q]
     return dict(sorted(total.items(), key=lambda kv: int(kv[0])))
 
 

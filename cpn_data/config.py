@@ -101,7 +101,7 @@ class SceneConfig:
     surface_threshold: float = 0.5  # keep a pair if |clean TSDF| < this at both contacts (TSDF units)
     mismatch_angle: float = 17.0  # re-paired contacts must turn the grasp vector by more than this (deg)
     mismatch_ratio: float = 1.0  # mismatched negatives made per positive
-    min_pairs: int = 10  # skip a scene with fewer positives or negatives
+    min_pairs: int = 10  # skip a scene (leave out a tsdf/<n>) with fewer positives or negatives (in its own pairs)
     save_depth: bool = False  # store depth/clean and depth/noisy
     hand_spacing: float = 0.005  # hand check: other objects' mesh edges split to this (m); boxes grow by it / sqrt(3)
     # tray (centred on the TSDF grid's x-y centre; its floor is the table top z = 0)

@@ -203,11 +203,13 @@ def scene_free(objects: list[SceneObject], cat: dict, owner: np.ndarray, idx: np
     return free
 
 
-def _pairs_in_view(objects, cat, owner, visible, graspable, free, grid, scene_cfg, rng) -> dict:
+def _pairs_in_view(objects, cat, owner, visible, graspable, free, grid, scene_cfg, rng, mismatched=None) -> dict:
     """Positives and negatives among the pairs ``visible`` (M,) bool in one clean TSDF.
 
     graspable: (M,) bool, labelled 1 with a free angle on the object; free: (M, K) bool scene-free approaches
-    (:func:`scene_free`, for every graspable pair visible in some volume).
+    (:func:`scene_free`, for every graspable pair visible in some volume); mismatched: (m1, m2) mismatched
+    negatives to use, else drawn from these positives and visible contacts. The result's ``mismatched``
+    holds them.
     """
     p1, p2 = cat["p1"], cat["p2"]
     cand = visible & graspable
@@ -215,22 +217,23 @@ def _pairs_in_view(objects, cat, owner, visible, graspable, free, grid, scene_cf
     pos_idx, collide_idx = np.flatnonzero(ok), np.flatnonzero(cand & ~ok)
     label_neg_idx = np.flatnonzero(visible & ~graspable)
 
-    # mismatched negatives from the positives
-    vis = np.flatnonzero(visible)
-    pool = np.concatenate([p1[vis], p2[vis]])
-    pool_n = np.concatenate([cat["n1"][vis], cat["n2"][vis]])
-    max_width = min(min(o.labels.max_width for o in objects), gripper.MAX_WIDTH)
-    count = int(round(scene_cfg.mismatch_ratio * len(pos_idx)))
-    m1, m2 = mismatched_pairs(rng, p1[pos_idx], normalize(p2[pos_idx] - p1[pos_idx]), cat["n1"][pos_idx],
-                              pool, pool_n, count, max_width, grid.voxel_size, scene_cfg.mismatch_angle,
-                              min(o.labels.friction for o in objects))
+    if mismatched is None:  # mismatched negatives from the positives
+        vis = np.flatnonzero(visible)
+        pool = np.concatenate([p1[vis], p2[vis]])
+        pool_n = np.concatenate([cat["n1"][vis], cat["n2"][vis]])
+        max_width = min(min(o.labels.max_width for o in objects), gripper.MAX_WIDTH)
+        count = int(round(scene_cfg.mismatch_ratio * len(pos_idx)))
+        mismatched = mismatched_pairs(rng, p1[pos_idx], normalize(p2[pos_idx] - p1[pos_idx]), cat["n1"][pos_idx],
+                                      pool, pool_n, count, max_width, grid.voxel_size, scene_cfg.mismatch_angle,
+                                      min(o.labels.friction for o in objects))
+    m1, m2 = mismatched
     neg_idx = np.concatenate([collide_idx, label_neg_idx])
     pos = np.stack([p1[pos_idx], p2[pos_idx]], axis=1)
     neg = np.concatenate([np.stack([p1[neg_idx], p2[neg_idx]], axis=1), np.stack([m1, m2], axis=1).reshape(-1, 2, 3)])
     stats = dict(pairs=int(len(p1)), visible=int(visible.sum()), candidates=int(cand.sum()),
                  positives=int(len(pos_idx)), neg_collision=int(len(collide_idx)),
                  neg_label=int(len(label_neg_idx)), neg_mismatch=int(len(m1)))
-    return dict(pos=pos, neg=neg, pos_free=free[pos_idx], pos_owner=owner[pos_idx], stats=stats)
+    return dict(pos=pos, neg=neg, pos_free=free[pos_idx], pos_owner=owner[pos_idx], stats=stats, mismatched=(m1, m2))
 
 
 def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, tray, scene_cfg, width_margin: float,
@@ -245,7 +248,9 @@ def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, 
     positives' free approach masks ``pos_free`` (P, K) bool, ``pos_owner``
     and ``stats``, all filtered by ``tsdf_clean``; and ``views``: {n: the same
     keys, filtered by clean_views[n]}. The hand check does not depend on the
-    views: it runs once, on every graspable pair visible in some volume.
+    views: it runs once, on every graspable pair visible in some volume; the
+    mismatched negatives of view count n are those of the all-views set whose
+    two contacts lie on the surface of clean_views[n].
     """
     if not objects:
         raise ValueError("label_scene: no objects")
@@ -268,9 +273,14 @@ def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, 
     check = np.flatnonzero(np.logical_or.reduce(list(visible.values())) & graspable)
     free = np.zeros((len(owner), K), dtype=bool)
     free[check] = scene_free(objects, cat, owner, check, tray, scene_cfg, width_margin, K)
-    out = {key: _pairs_in_view(objects, cat, owner, vis, graspable, free, grid, scene_cfg, rng)
-           for key, vis in visible.items()}
-    result = out.pop(None)
+    result = _pairs_in_view(objects, cat, owner, visible.pop(None), graspable, free, grid, scene_cfg, rng)
     result["stats"]["hand_margin"] = round(float(scene_cfg.hand_spacing / np.sqrt(3.0)), 5)
-    result["views"] = {n: out.get(n, dict(result)) for n in sorted(clean_views)}
+    m1, m2 = result["mismatched"]
+    views = {}
+    for n, vis in visible.items():
+        seen = (surface_mask(clean_views[n], grid, m1, scene_cfg.surface_threshold)
+                & surface_mask(clean_views[n], grid, m2, scene_cfg.surface_threshold))
+        views[n] = _pairs_in_view(objects, cat, owner, vis, graspable, free, grid, scene_cfg, rng,
+                                  (m1[seen], m2[seen]))
+    result["views"] = {n: views.get(n, dict(result)) for n in sorted(clean_views)}
     return result

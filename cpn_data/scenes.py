@@ -20,7 +20,8 @@ so shards and workers make identical files. Convex collision shapes are cached
 next to the labels (``OUT/collision`` when the labels folder is read-only). A
 scene that cannot be made (too few pairs, every object gone, an empty depth
 image, a bad labels file) is recorded in ``summary.json`` with its reason and
-tried again by a later run; objects without labels are left out of the draw and
+tried again by a later run; a ``tsdf/<n>`` whose own pairs are too few is left
+out of its file (``dropped_volumes`` in the record); objects without labels are left out of the draw and
 listed under ``missing_labels``.
 """
 from __future__ import annotations
@@ -283,21 +284,25 @@ def make_scene(job: SceneJob, index: int) -> tuple[SceneData, dict]:
     pairs = label_scene(objects, tsdf_clean, grid, scene_tray(cfg), sc, cfg.gripper.width_margin, rng, clean_views)
     timing["label"] = time.perf_counter() - t
     pos, neg = pairs["pos"], pairs["neg"]
-    for name, p in [("all views", pairs)] + [(f"tsdf/{n}", v) for n, v in pairs["views"].items()]:
-        if len(p["pos"]) < sc.min_pairs or len(p["neg"]) < sc.min_pairs:
-            raise SceneSkipped(f"{name}: {len(p['pos'])} positives and {len(p['neg'])} negatives, fewer than "
-                               f"scene.min_pairs = {sc.min_pairs} (visible pairs: {p['stats']['visible']})")
-    by_views = {n: [int(len(v["pos"])), int(len(v["neg"]))] for n, v in pairs["views"].items()}
+    too_few = lambda p: len(p["pos"]) < sc.min_pairs or len(p["neg"]) < sc.min_pairs  # noqa: E731
+    if too_few(pairs):
+        raise SceneSkipped(f"{len(pos)} positives and {len(neg)} negatives, fewer than scene.min_pairs = "
+                           f"{sc.min_pairs} (visible pairs: {pairs['stats']['visible']})")
+    views = {n: v for n, v in pairs["views"].items() if not too_few(v)}  # a volume with too few is left out
+    dropped = {n: [int(len(v["pos"])), int(len(v["neg"]))] for n, v in pairs["views"].items() if n not in views}
+    if not views:
+        raise SceneSkipped(f"every volume has fewer than scene.min_pairs = {sc.min_pairs} positives or negatives")
     record = dict(info, objects=len(objects), attempts=len(retries) + 1, retries=retries, pos=int(len(pos)),
-                  neg=int(len(neg)), pairs_by_views=by_views, label_stats=pairs["stats"],
+                  neg=int(len(neg)), pairs_by_views={n: [int(len(v["pos"])), int(len(v["neg"]))]
+                                                     for n, v in views.items()},
+                  dropped_volumes=dropped, label_stats=pairs["stats"],
                   timing={k: round(v, 3) for k, v in timing.items()})
     data = SceneData(
         voxel_size=grid.voxel_size, origin=np.asarray(grid.origin), truncation=cfg.tsdf.truncation,
-        seed=job.seed, num_objects=len(objects), tsdf=tsdf, tsdf_clean=tsdf_clean,
+        seed=job.seed, num_objects=len(objects), tsdf={n: tsdf[n] for n in views}, tsdf_clean=tsdf_clean,
         names=[o.labels.object for o in objects], poses=np.stack([o.T_world_obj for o in objects]),
         scales=np.array([o.scale for o in objects]), pos=grid.world_to_voxel(pos), neg=grid.world_to_voxel(neg),
-        pairs_by_views={n: (grid.world_to_voxel(v["pos"]), grid.world_to_voxel(v["neg"]))
-                        for n, v in pairs["views"].items()},
+        pairs_by_views={n: (grid.world_to_voxel(v["pos"]), grid.world_to_voxel(v["neg"])) for n, v in views.items()},
         intrinsics=K, extrinsics=extrinsics,
         depth_clean=clean if sc.save_depth else None, depth_noisy=noisy if sc.save_depth else None,
         config=cfg.to_dict(),

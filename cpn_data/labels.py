@@ -32,7 +32,7 @@ def label_object(spec: ObjectSpec, cfg, rng: np.random.Generator) -> ObjectLabel
     check_mesh(mesh, spec.source, cfg.objects.mm_extent, cfg.objects.min_extent)
     solid, report = repair(mesh, spec.source)
     mesh = subdivide(solid, cfg.labels.max_edge)
-    pairs = label_pairs(mesh, cfg.labels, rng)
+    pairs = label_pairs(mesh, cfg.labels, rng, cfg.gripper.width_margin)
     free = pairs["free"]
     stats = dict(report, vertices=int(len(mesh.vertices)), faces=int(len(mesh.faces)),
                  sampled=int(pairs["sampled"]), pairs=int(len(pairs["p1"])),
@@ -50,7 +50,8 @@ def label_object(spec: ObjectSpec, cfg, rng: np.random.Generator) -> ObjectLabel
 
 def label_settings(cfg) -> dict:
     """The settings an object's labels are made with (stored in its file)."""
-    return {"objects": dataclasses.asdict(cfg.objects), "labels": dataclasses.asdict(cfg.labels)}
+    return {"objects": dataclasses.asdict(cfg.objects), "gripper": dataclasses.asdict(cfg.gripper),
+            "labels": dataclasses.asdict(cfg.labels)}
 
 
 def _labels_differ(path: Path, current: dict) -> list[str]:

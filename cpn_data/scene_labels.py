@@ -2,7 +2,9 @@
 
 1. Each object's pairs are moved to the world by its pose (``world = T_world_obj @ (scale * p)``).
 2. Surface filter: a pair is kept only when |clean TSDF| < ``scene.surface_threshold``
-   at both contacts (an occluded contact is not ground truth).
+   at both contacts (an occluded contact is not ground truth): the clean TSDF
+   of all views for the all-views set, and the clean TSDF of the first n views
+   for the pairs of ``tsdf/<n>``.
 3. Positive: graspable on its object (label 1) and, in the scene, at least one
    approach angle that was free on the object is free of the other objects, the
    tray and the table, and does not come from below (approach z > 0).
@@ -107,16 +109,12 @@ def table_collisions(centres, g, e1, e2, openings, num_angles: int, table_z: flo
     zk = np.cos(t)[None] * e1[:, 2:3] + np.sin(t)[None] * e2[:, 2:3]  # (P, K) z of the approach
     xk = np.cos(t)[None] * e2[:, 2:3] - np.sin(t)[None] * e1[:, 2:3]  # (P, K) z of the TCP x axis
     lowest = np.full(zk.shape, np.inf)
-    boxes = gripper.hand_boxes(0.0)
-    side = (0.0, 0.5, -0.5)
-    for (lo, hi), s in zip(boxes, side):
-        for cx in (lo[0], hi[0]):
-            for cz in (lo[2], hi[2]):
-                for cy in (lo[1], hi[1]):
-                    y = cy + s * openings  # (P,)
-                    z = centres[:, 2:3] + cx * xk + cz * zk + (y * g[:, 2])[:, None]
-                    lowest = np.minimum(lowest, z)
-    return lowest < table_z
+    side = gripper.PART_SIDE[gripper.box_parts()]
+    for (lo, hi), s in zip(gripper.hand_boxes(0.0), side):  # a box's lowest corner: the lowest end on each axis
+        y = np.minimum((lo[1] + s * openings) * g[:, 2], (hi[1] + s * openings) * g[:, 2])  # (P,)
+        z = np.minimum(lo[0] * xk, hi[0] * xk) + np.minimum(lo[2] * zk, hi[2] * zk) + y[:, None]
+        lowest = np.minimum(lowest, z)
+    return centres[:, 2:3] + lowest < table_z
 
 
 def wall_points(tray, spacing: float) -> np.ndarray:
@@ -177,15 +175,82 @@ def mismatched_pairs(rng: np.random.Generator, p1, g, n1, pool, pool_normals, co
 # ------------------------------------------------------------------ the whole scene
 
 
+def scene_free(objects: list[SceneObject], cat: dict, owner: np.ndarray, idx: np.ndarray, tray, scene_cfg,
+               width_margin: float, K: int) -> np.ndarray:
+    """(len(idx), K) bool: approach k of pair idx[i] is free on its object, not from below, and clear of the scene.
+
+    cat: the objects' world pairs concatenated (:func:`world_pairs`); owner: (M,) object of each pair.
+    """
+    p1, p2 = cat["p1"][idx], cat["p2"][idx]
+    c = 0.5 * (p1 + p2)
+    g = normalize(p2 - p1)
+    e1, e2 = cat["e1"][idx], cat["e2"][idx]
+    openings = np.minimum(np.linalg.norm(p2 - p1, axis=1) + width_margin, gripper.MAX_WIDTH)
+    t = 2 * np.pi * np.arange(K) / K
+    approach_z = np.cos(t)[None] * e1[:, 2:3] + np.sin(t)[None] * e2[:, 2:3]
+    free = cat["free"][idx] & (approach_z <= APPROACH_MAX_Z)
+    spacing = scene_cfg.hand_spacing
+    sweep = HandSweep(K, spacing / np.sqrt(3.0))  # every face point lies this close to a vertex of the split mesh
+    free &= ~table_collisions(c, g, e1, e2, openings, K)
+    # cheapest first; only pairs with an angle still free go on to the next obstacle
+    obstacles = [o.obstacle_points(spacing) for o in objects]
+    stages = [(wall_points(tray, spacing / np.sqrt(1.5)), None)] if tray is not None else []
+    stages.append((np.concatenate(obstacles), np.concatenate([np.full(len(v), i) for i, v in enumerate(obstacles)])))
+    for points, point_owner in stages:
+        live = np.flatnonzero(free.any(axis=1))
+        free[live] &= ~sweep.collisions(c[live], g[live], e1[live], e2[live], openings[live], points,
+                                        owner[idx][live], point_owner)
+    return free
+
+
+def _pairs_in_view(objects, cat, owner, visible, graspable, free, grid, scene_cfg, rng, mismatched=None) -> dict:
+    """Positives and negatives among the pairs ``visible`` (M,) bool in one clean TSDF.
+
+    graspable: (M,) bool, labelled 1 with a free angle on the object; free: (M, K) bool scene-free approaches
+    (:func:`scene_free`, for every graspable pair visible in some volume); mismatched: (m1, m2) mismatched
+    negatives to use, else drawn from these positives and visible contacts. The result's ``mismatched``
+    holds them.
+    """
+    p1, p2 = cat["p1"], cat["p2"]
+    cand = visible & graspable
+    ok = cand & free.any(axis=1)
+    pos_idx, collide_idx = np.flatnonzero(ok), np.flatnonzero(cand & ~ok)
+    label_neg_idx = np.flatnonzero(visible & ~graspable)
+
+    if mismatched is None:  # mismatched negatives from the positives
+        vis = np.flatnonzero(visible)
+        pool = np.concatenate([p1[vis], p2[vis]])
+        pool_n = np.concatenate([cat["n1"][vis], cat["n2"][vis]])
+        max_width = min(min(o.labels.max_width for o in objects), gripper.MAX_WIDTH)
+        count = int(round(scene_cfg.mismatch_ratio * len(pos_idx)))
+        mismatched = mismatched_pairs(rng, p1[pos_idx], normalize(p2[pos_idx] - p1[pos_idx]), cat["n1"][pos_idx],
+                                      pool, pool_n, count, max_width, grid.voxel_size, scene_cfg.mismatch_angle,
+                                      min(o.labels.friction for o in objects))
+    m1, m2 = mismatched
+    neg_idx = np.concatenate([collide_idx, label_neg_idx])
+    pos = np.stack([p1[pos_idx], p2[pos_idx]], axis=1)
+    neg = np.concatenate([np.stack([p1[neg_idx], p2[neg_idx]], axis=1), np.stack([m1, m2], axis=1).reshape(-1, 2, 3)])
+    stats = dict(pairs=int(len(p1)), visible=int(visible.sum()), candidates=int(cand.sum()),
+                 positives=int(len(pos_idx)), neg_collision=int(len(collide_idx)),
+                 neg_label=int(len(label_neg_idx)), neg_mismatch=int(len(m1)))
+    return dict(pos=pos, neg=neg, pos_free=free[pos_idx], pos_owner=owner[pos_idx], stats=stats, mismatched=(m1, m2))
+
+
 def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, tray, scene_cfg, width_margin: float,
-                rng: np.random.Generator) -> dict:
+                rng: np.random.Generator, clean_views: dict | None = None) -> dict:
     """Positive and negative pairs of a settled scene.
 
-    objects: the settled objects; tsdf_clean: (nx, ny, nz) noise-free TSDF on
-    ``grid``; tray: the :class:`cpn_data.simulation.Tray` (or None);
-    width_margin: the hand opens to min(width + margin, MAX_WIDTH).
+    objects: the settled objects; tsdf_clean: (nx, ny, nz) noise-free TSDF of
+    all views on ``grid``; tray: the :class:`cpn_data.simulation.Tray` (or None);
+    width_margin: the hand opens to min(width + margin, MAX_WIDTH);
+    clean_views: {n: (nx, ny, nz) noise-free TSDF of the first n views}.
     Returns pos (P, 2, 3), neg (Q, 2, 3) float64 world pairs (p1, p2), the
-    positives' free approach masks ``pos_free`` (P, K) bool, and ``stats``.
+    positives' free approach masks ``pos_free`` (P, K) bool, ``pos_owner``
+    and ``stats``, all filtered by ``tsdf_clean``; and ``views``: {n: the same
+    keys, filtered by clean_views[n]}. The hand check does not depend on the
+    views: it runs once, on every graspable pair visible in some volume; the
+    mismatched negatives of view count n are those of the all-views set whose
+    two contacts lie on the surface of clean_views[n].
     """
     if not objects:
         raise ValueError("label_scene: no objects")
@@ -196,50 +261,26 @@ def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, 
     parts = [world_pairs(o) for o in objects]
     cat = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
     owner = np.concatenate([np.full(len(p["p1"]), i) for i, p in enumerate(parts)])
-    p1, p2 = cat["p1"], cat["p2"]
-    visible = (surface_mask(tsdf_clean, grid, p1, scene_cfg.surface_threshold)
-               & surface_mask(tsdf_clean, grid, p2, scene_cfg.surface_threshold))
+    clean_views = dict(clean_views or {})
+
+    def visible_in(volume):
+        return (surface_mask(volume, grid, cat["p1"], scene_cfg.surface_threshold)
+                & surface_mask(volume, grid, cat["p2"], scene_cfg.surface_threshold))
+
+    same = {n for n, vol in clean_views.items() if np.array_equal(vol, tsdf_clean)}  # all the views: reuse
+    visible = {None: visible_in(tsdf_clean)} | {n: visible_in(v) for n, v in clean_views.items() if n not in same}
     graspable = cat["label"] & cat["free"].any(axis=1)
-    cand = np.flatnonzero(visible & graspable)
-
-    # scene check of the candidates' approaches
-    c = 0.5 * (p1[cand] + p2[cand])
-    g = normalize(p2[cand] - p1[cand])
-    e1, e2 = cat["e1"][cand], cat["e2"][cand]
-    widths = np.linalg.norm(p2[cand] - p1[cand], axis=1)
-    openings = np.minimum(widths + width_margin, gripper.MAX_WIDTH)
-    t = 2 * np.pi * np.arange(K) / K
-    approach_z = np.cos(t)[None] * e1[:, 2:3] + np.sin(t)[None] * e2[:, 2:3]
-    free = cat["free"][cand] & (approach_z <= APPROACH_MAX_Z)
-    spacing = scene_cfg.hand_spacing
-    margin = spacing / np.sqrt(3.0)  # every face point lies this close to a vertex of the split mesh
-    sweep = HandSweep(K, margin)
-    free &= ~table_collisions(c, g, e1, e2, openings, K)
-    # cheapest first; only pairs with an angle still free go on to the next obstacle
-    obstacles = [o.obstacle_points(spacing) for o in objects]
-    stages = [(wall_points(tray, spacing / np.sqrt(1.5)), None)] if tray is not None else []
-    stages.append((np.concatenate(obstacles), np.concatenate([np.full(len(v), i) for i, v in enumerate(obstacles)])))
-    for points, point_owner in stages:
-        live = np.flatnonzero(free.any(axis=1))
-        free[live] &= ~sweep.collisions(c[live], g[live], e1[live], e2[live], openings[live], points,
-                                        owner[cand][live], point_owner)
-    ok = free.any(axis=1)
-    pos_idx, collide_idx = cand[ok], cand[~ok]
-    label_neg_idx = np.flatnonzero(visible & ~graspable)
-
-    # mismatched negatives from the positives
-    vis = np.flatnonzero(visible)
-    pool = np.concatenate([p1[vis], p2[vis]])
-    pool_n = np.concatenate([cat["n1"][vis], cat["n2"][vis]])
-    max_width = min(min(o.labels.max_width for o in objects), gripper.MAX_WIDTH)
-    count = int(round(scene_cfg.mismatch_ratio * len(pos_idx)))
-    m1, m2 = mismatched_pairs(rng, p1[pos_idx], normalize(p2[pos_idx] - p1[pos_idx]), cat["n1"][pos_idx],
-                              pool, pool_n, count, max_width, grid.voxel_size, scene_cfg.mismatch_angle,
-                              min(o.labels.friction for o in objects))
-    neg_idx = np.concatenate([collide_idx, label_neg_idx])
-    pos = np.stack([p1[pos_idx], p2[pos_idx]], axis=1)
-    neg = np.concatenate([np.stack([p1[neg_idx], p2[neg_idx]], axis=1), np.stack([m1, m2], axis=1).reshape(-1, 2, 3)])
-    stats = dict(pairs=int(len(p1)), visible=int(visible.sum()), candidates=int(len(cand)),
-                 positives=int(len(pos_idx)), neg_collision=int(len(collide_idx)),
-                 neg_label=int(len(label_neg_idx)), neg_mismatch=int(len(m1)), hand_margin=round(float(margin), 5))
-    return dict(pos=pos, neg=neg, pos_free=free[ok], pos_owner=owner[pos_idx], stats=stats)
+    check = np.flatnonzero(np.logical_or.reduce(list(visible.values())) & graspable)
+    free = np.zeros((len(owner), K), dtype=bool)
+    free[check] = scene_free(objects, cat, owner, check, tray, scene_cfg, width_margin, K)
+    result = _pairs_in_view(objects, cat, owner, visible.pop(None), graspable, free, grid, scene_cfg, rng)
+    result["stats"]["hand_margin"] = round(float(scene_cfg.hand_spacing / np.sqrt(3.0)), 5)
+    m1, m2 = result["mismatched"]
+    views = {}
+    for n, vis in visible.items():
+        seen = (surface_mask(clean_views[n], grid, m1, scene_cfg.surface_threshold)
+                & surface_mask(clean_views[n], grid, m2, scene_cfg.surface_threshold))
+        views[n] = _pairs_in_view(objects, cat, owner, vis, graspable, free, grid, scene_cfg, rng,
+                                  (m1[seen], m2[seen]))
+    result["views"] = {n: views.get(n, dict(result)) for n in sorted(clean_views)}
+    return result

@@ -3,12 +3,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from cpn_data import gripper
+from cpn_data import camera, gripper
 from cpn_data.config import load_config, override
 from cpn_data.geometry import approach_basis, grasp_frames, invert_transform, make_transform, normalize, \
     random_rotation, transform_points
 from cpn_data.grid import Grid
-from cpn_data.scene_labels import HandSweep, SceneObject, label_scene, mismatched_pairs, surface_mask, \
+from cpn_data.scene_labels import SceneObject, label_scene, mismatched_pairs, surface_mask, \
     table_collisions, world_pairs
 from cpn_data.scenes import fuse, render_views, scene_tray
 from cpn_data.simulation import World
@@ -33,56 +33,10 @@ def box_labels(name: str, size, pairs=(), labels=None, free=None) -> ObjectLabel
                         free_mask=np.packbits(free, axis=1).reshape(m, K // 8))
 
 
-def _pair_frames(rng, n):
-    c = rng.uniform(0.1, 0.3, size=(n, 3))
-    g = normalize(rng.normal(size=(n, 3)))
-    e1, e2 = approach_basis(g)
-    return c, g, e1, e2
-
-
-def _brute_force(c, g, e1, e2, openings, points, margin):
-    t = 2 * np.pi * np.arange(K) / K
-    hit = np.zeros((len(c), K), dtype=bool)
-    for m in range(len(c)):
-        boxes = gripper.hand_boxes(openings[m])
-        boxes[:, 0] -= margin
-        boxes[:, 1] += margin
-        z = np.cos(t)[:, None] * e1[m] + np.sin(t)[:, None] * e2[m]
-        frames = grasp_frames(np.repeat(c[m:m + 1] - 0.01 * g[m], K, 0), np.repeat(c[m:m + 1] + 0.01 * g[m], K, 0), z)
-        for k in range(K):
-            hit[m, k] = gripper.points_in_boxes(transform_points(invert_transform(frames[k]), points), boxes).any()
-    return hit
-
-
-@pytest.mark.parametrize("margin", [0.0, 0.003])
-def test_hand_sweep_is_conservative_and_close_to_the_exact_box_test(margin):
-    rng = np.random.default_rng(0)
-    c, g, e1, e2 = _pair_frames(rng, 25)
-    openings = rng.uniform(0.02, gripper.MAX_WIDTH, size=25)
-    points = rng.uniform(0.0, 0.4, size=(60, 3))
-    sweep = HandSweep(K, margin).collisions(c, g, e1, e2, openings, points)
-    exact = _brute_force(c, g, e1, e2, openings, points, margin)
-    assert 0.2 < exact.mean() < 0.9
-    assert not (exact & ~sweep).any()  # never misses a collision
-    assert (sweep & ~exact).sum() <= 0.02 * exact.sum()  # and adds few (bins are 1 mm)
-
-
-def test_hand_sweep_known_point_and_owner_exclusion():
-    c, g = np.array([[0.2, 0.2, 0.1]]), np.array([[1.0, 0.0, 0.0]])
-    e1, e2 = approach_basis(g)  # e1 = -z: angle 0 approaches straight down
-    np.testing.assert_allclose(e1[0], [0, 0, -1], atol=1e-12)
-    palm = c + np.array([0.0, 0.0, 0.08])  # 8 cm above the TCP: inside the palm when approaching downwards
-    hit = HandSweep(K, 0.0).collisions(c, g, e1, e2, np.array([0.05]), palm)[0]
-    assert hit[0] and not hit[K // 2]  # from below, the point is 8 cm in front of the fingertips
-    assert hit.sum() < K // 4
-    none = HandSweep(K, 0.0).collisions(c, g, e1, e2, np.array([0.05]), palm, pair_owner=[3], point_owner=[3])
-    assert not none.any()
-
-
 def test_table_collisions_known_heights():
     g = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     e1, e2 = approach_basis(g)
-    tip = gripper.hand_boxes(0.05)[1, 1, 2]  # fingertips reach this far past the TCP (8.8 mm)
+    tip = gripper.part_bounds(0.05)[gripper.LEFT, 1, 2]  # fingertips reach this far past the TCP (8.8 mm)
     c = np.array([[0.2, 0.2, tip + 0.002], [0.2, 0.2, tip - 0.002]])
     hit = table_collisions(c, g, e1, e2, np.array([0.05, 0.05]), K)
     assert not hit[0, 0] and hit[1, 0]  # straight down: fingertips just above / below the table top
@@ -149,9 +103,9 @@ def two_box_scene():
         for o in objects:
             world.add_object(o.labels.object, o.labels.vertices, o.labels.faces, None, o.T_world_obj, 0.0, np.zeros(3))
         K_cam, extrinsics, _, depth = render_views(cfg, world, np.random.default_rng(0))
-    _, tsdf_clean = fuse(cfg, K_cam, extrinsics, depth, depth)
+    _, tsdf_clean, _ = fuse(cfg, K_cam, extrinsics, depth, depth)
     grid = Grid.from_config(cfg.tsdf)
-    out = label_scene(objects, tsdf_clean, grid, tray, cfg.scene, cfg.labels.width_margin, np.random.default_rng(1))
+    out = label_scene(objects, tsdf_clean, grid, tray, cfg.scene, cfg.gripper.width_margin, np.random.default_rng(1))
     return cfg, objects, out
 
 
@@ -184,8 +138,49 @@ def test_label_scene_free_approaches_are_above_and_clear_of_the_other_box(two_bo
     assert free[0] and (z[free, 2] <= 1e-9).all()  # straight down is free; none from below
     assert free.sum() < K // 2  # tilting towards box B collides
     frames = grasp_frames(np.repeat(wp["p1"][1:2], K, 0), np.repeat(wp["p2"][1:2], K, 0), z)
-    boxes = gripper.hand_boxes(min(0.05 + cfg.labels.width_margin, gripper.MAX_WIDTH))
+    boxes = gripper.hand_boxes(min(0.05 + cfg.gripper.width_margin, gripper.MAX_WIDTH))
     b_points = objects[1].world_vertices()
     for k in np.flatnonzero(free):  # exact check against B's mesh and the table
         local = transform_points(invert_transform(frames[k]), b_points)
         assert not gripper.points_in_boxes(local, boxes).any()
+
+
+def test_each_volume_gets_the_pairs_its_own_views_saw():
+    """Views 1-2 look from -x, views 3-6 from +x: the +x half of a box is seen only from view 3 on."""
+    cfg = override(load_config(), **{"scene.views": 6, "scene.save_views": [2, 4, 6]})
+    tray = scene_tray(cfg)
+    cx, cy = tray.centre
+    h = 0.025
+    rng = np.random.default_rng(3)
+    mesh = trimesh.creation.box([2 * h] * 3)
+    p1, _ = trimesh.sample.sample_surface(mesh, 300, seed=rng)  # random contacts all over the box
+    p2, _ = trimesh.sample.sample_surface(mesh, 300, seed=rng)
+    pairs = [(a, b, (0, 0, 1), (0, 0, 1)) for a, b in zip(p1, p2) if 0.01 < np.linalg.norm(b - a) < 0.07]
+    lab = box_labels("a", [2 * h] * 3, pairs, labels=rng.integers(0, 2, size=len(pairs)))
+    objects = [SceneObject(lab, make_transform(np.eye(3), [cx, cy, h]))]
+    eyes = [(-0.5, 0.0, 0.4), (-0.45, 0.1, 0.45), (0.5, 0.0, 0.4), (0.45, -0.1, 0.45), (0.4, 0.2, 0.5), (0.5, 0.1, 0.3)]
+    extrinsics = np.stack([camera.look_at(np.array([cx, cy, 0.0]) + e, [cx, cy, h]) for e in eyes])
+    K_cam = camera.intrinsics_from_fov(cfg.scene.width, cfg.scene.height, cfg.scene.fov_y)
+    with World() as world:
+        world.add_tray(tray)
+        world.add_table()
+        world.add_object("a", lab.vertices, lab.faces, None, objects[0].T_world_obj, 0.0, np.zeros(3))
+        depth = np.stack([camera.render(world.client, K_cam, T, cfg.scene.width, cfg.scene.height)[1]
+                          for T in extrinsics])
+    _, tsdf_clean, clean_views = fuse(cfg, K_cam, extrinsics, depth, depth)
+    assert sorted(clean_views) == [2, 4, 6] and clean_views[6] is tsdf_clean
+    grid = Grid.from_config(cfg.tsdf)
+    out = label_scene(objects, tsdf_clean, grid, tray, cfg.scene, cfg.gripper.width_margin, np.random.default_rng(1),
+                      clean_views)
+    views = out["views"]
+    seen = {n: views[n]["stats"]["visible"] for n in views}
+    assert 0 < seen[2] < seen[4] <= seen[6] == out["stats"]["visible"]  # the far side appears from view 3 on
+    assert len(views[2]["pos"]) + len(views[2]["neg"]) < len(views[6]["pos"]) + len(views[6]["neg"])
+    np.testing.assert_array_equal(views[6]["pos"], out["pos"])  # all the views: the all-views set
+    for n, v in views.items():  # every pair of tsdf/<n> lies on the surface of the clean TSDF of those n views
+        ends = np.concatenate([v["pos"], v["neg"]]).reshape(-1, 3)
+        assert len(ends) and surface_mask(clean_views[n], grid, ends, cfg.scene.surface_threshold).all()
+    # the all-views pairs include contacts the first two views never saw (the old labels of tsdf/2)
+    all_ends = np.concatenate([out["pos"], out["neg"]]).reshape(-1, 3)
+    unseen = all_ends[~surface_mask(clean_views[2], grid, all_ends, cfg.scene.surface_threshold)]
+    assert len(unseen) > 100 and np.mean(unseen[:, 0] > cx) > 0.6  # mostly on the far (+x) side (75 %)

@@ -233,6 +233,8 @@ def eval_clutter_cmd(
     shard: ShardOpt = None,
     seed: SeedOpt = 0,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu | cuda (default: cuda if present).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo the records OUT holds when they were made "
+                                            "with other settings.")] = False,
 ):
     """Clutter removal in simulation: detect, grasp, remove, round after round; writes results.json."""
     from cpn_data.batch import parse_shard
@@ -248,7 +250,7 @@ def eval_clutter_cmd(
             checkpoint = DEFAULT_CHECKPOINT
         results = evaluate(cfg, objects, out, scorer=scorer, checkpoint=checkpoint if scorer == "cpn" else None,
                            device=_device(device), noise_on=noise, single=single, open_loop=open_loop,
-                           workers=workers, shard=parse_shard(shard), seed=seed)
+                           workers=workers, shard=parse_shard(shard), seed=seed, overwrite=overwrite)
     except (CpnError, OSError) as exc:
         _fail(exc)
     s = results["summary"]

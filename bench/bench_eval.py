@@ -50,6 +50,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
     ap.add_argument("--config", default=None)
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_eval"))
+    ap.add_argument("--only", action="append", default=[], help="Run only cells whose name holds this text "
+                    "(repeatable), e.g. hand_pile")
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args()
 
@@ -59,6 +61,8 @@ def main() -> None:
             cfg = override(load_config(args.config), **{"eval.robot": robot, "eval.mode": mode,
                                                         "eval.num_objects": [n], "eval.rounds": args.rounds})
             name = cell_name(robot, mode, n, scorer, noisy)
+            if args.only and not any(o in name for o in args.only):
+                continue
             start = time.perf_counter()
             res = evaluate(cfg, args.objects, Path(args.out) / name, scorer=scorer,
                            checkpoint=args.checkpoint if scorer == "cpn" else None, noise_on=noisy,

@@ -32,7 +32,7 @@ import numpy as np
 
 from cpn_data import camera, noise
 from cpn_data.batch import Item, run_batch, shard_items, write_text_atomic
-from cpn_data.config import Config
+from cpn_data.config import Config, settings_diff
 from cpn_data.errors import InputError
 from cpn_data.geometry import make_transform
 from cpn_data.objects import resolve_objects
@@ -293,6 +293,29 @@ def _write_record(item: Item, job: EvalJob, folder: str, fn) -> dict:
     return {k: record[k] for k in keys if k in record} | {"attempts": len(record.get("attempts", record.get("trials", [])))}
 
 
+SETTINGS_FREE = ("config.eval.rounds", "config.eval.png_attempts")  # may change between runs into one OUT
+
+
+def _check_settings(out: Path, folder: str, settings: dict, overwrite: bool) -> None:
+    """InputError when ``out`` holds records of other settings (or, with ``overwrite``, delete them)."""
+    path = out / "config.json"
+    records = out / folder
+    if not path.is_file() or not any(records.glob(f"*{ROUND_SUFFIX}")):
+        return
+    try:
+        stored = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        stored = {}
+    keys = settings_diff(stored, settings, ignore=SETTINGS_FREE)
+    if not keys:
+        return
+    if not overwrite:
+        raise InputError(f"{path}: {out} holds records made with other settings: {'; '.join(keys[:5])}"
+                         f"{' ...' if len(keys) > 5 else ''}; pass --overwrite to redo them, or pick another --out")
+    for f in records.glob(f"*{ROUND_SUFFIX}"):
+        f.unlink()
+
+
 def read_records(folder: Path) -> list[dict]:
     """Every finished record in ``folder`` (round_*.json or object files), by index."""
     records = []
@@ -308,12 +331,14 @@ def read_records(folder: Path) -> list[dict]:
 
 def evaluate(cfg, objects: str, out, scorer: str = "antipodal", checkpoint=None, device: str = "cpu",
              noise_on: bool | None = None, single: bool = False, open_loop: bool = False, workers: int = 1,
-             shard: tuple[int, int] = (0, 1), seed: int = 0) -> dict:
+             shard: tuple[int, int] = (0, 1), seed: int = 0, overwrite: bool = False) -> dict:
     """Run (or resume) an evaluation into ``out``; returns results.json's content.
 
     cfg: the full config (``cfg.eval`` the protocol); objects: a set name or
     folder; scorer: cpn | antipodal | random (cpn needs ``checkpoint``);
     noise_on: Kinect noise (None: ``eval.arm_noise`` or ``eval.hand_noise``).
+    An ``out`` that holds records made with other settings is refused (naming
+    the keys) unless ``overwrite``, which deletes them; more rounds are fine.
     """
     e = cfg.eval
     specs = resolve_objects(cfg, objects)
@@ -329,8 +354,9 @@ def evaluate(cfg, objects: str, out, scorer: str = "antipodal", checkpoint=None,
                   bool(noise_on), bool(open_loop), int(seed))
     settings = {"config": cfg.to_dict(), "objects": objects, "scorer": scorer, "checkpoint": job.checkpoint,
                 "noise": job.noise, "single": single, "open_loop": open_loop, "seed": seed}
-    write_text_atomic(out / "config.json", json.dumps(settings, indent=1, sort_keys=True))
     folder = "objects" if single else "rounds"
+    _check_settings(out, folder, settings, overwrite)
+    write_text_atomic(out / "config.json", json.dumps(settings, indent=1, sort_keys=True))
     if single:
         items = [Item(k, s.name, s.source) for k, s in enumerate(specs)]
         fn = functools.partial(_write_record, job=job, folder=folder, fn=run_single)

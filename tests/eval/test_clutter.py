@@ -87,3 +87,17 @@ def test_cli_bad_option_is_one_line(objects, tmp_path):
     assert res.exit_code == 2
     assert "eval.robot must be arm or hand" in res.output
     assert "Traceback" not in res.output
+
+
+def test_other_settings_into_the_same_out_are_refused(objects, full_run, tmp_path):
+    import shutil
+
+    from cpn_data.errors import InputError
+
+    out = tmp_path / "copy"
+    shutil.copytree(full_run[0], out)
+    with pytest.raises(InputError, match="other settings: scorer"):
+        evaluate(_cfg(), str(objects), out, scorer="random")
+    evaluate(_cfg(rounds=1), str(objects), out, scorer="random", overwrite=True)
+    assert [r["index"] for r in read_records(out / "rounds")] == [0]
+    assert json.loads((out / "config.json").read_text())["scorer"] == "random"

@@ -9,11 +9,18 @@ paper profiles, on the CPU (``--threads`` torch threads) and on CUDA where
 available. The antipodal scorer (no network) is timed alongside, and a short
 study compares top_fraction 3 per mille with 3 percent.
 
+``--recall DIR`` instead measures recall on scene files: the default profile
+with the shipped checkpoint (``assets/cpn.pt``) on every ``tsdf/<n>`` of every
+scene (the scene's tray given as obstacles), and reports per object count and
+view count the share of volumes with no grasp, the median pairs, free poses
+and planning time.
+
 Scenes: ``--scenes DIR`` reads scene files (``tsdf/<most views>``, grouped by
 their object count); otherwise synthetic TSDFs of random boxes, cylinders and
 spheres on a table, seen from above (tests/eval/synthetic.py).
 
     python bench/bench_detect.py [--scenes DIR] [--per-count 3] [--repeats 3] [--markdown]
+    python bench/bench_detect.py --recall DIR [--markdown]
 
 Prints one JSON document (and the Markdown table with --markdown).
 """
@@ -130,6 +137,49 @@ def markdown(results: dict) -> str:
     return "\n".join(lines)
 
 
+def recall(folder: Path, profile: str, checkpoint: Path, device: str) -> dict:
+    """Detect on every tsdf/<n> of every scene file in ``folder``; rows per (object count, views)."""
+    import inspect
+
+    from cpn_data.scenes import scene_tray
+    from cpn_data.store import read_scene
+
+    cfg = load_config(ROOT / "configs" / f"{profile}.toml")
+    det = GraspDetector(CpnScorer(checkpoint, device), cfg, device)
+    walls = scene_tray(cfg).walls()
+    kwargs = {"obstacles": walls} if "obstacles" in inspect.signature(det.detect).parameters else {}
+    calls = {}
+    for k, path in enumerate(sorted(Path(folder).glob("*.h5"))):
+        sc = read_scene(path)
+        for n, tsdf in sorted(sc.tsdf.items()):
+            vol = Volume.from_arrays(tsdf, sc.origin, sc.voxel_size, sc.truncation)
+            if k == 0 and not calls:
+                det.detect(vol, **kwargs)  # warm-up
+            res = det.detect(vol, **kwargs)
+            calls.setdefault((int(sc.num_objects), n), []).append(res)
+    rows = {}
+    for (objects, views), res in sorted(calls.items()):
+        rows[f"{objects}/{views}"] = {
+            "objects": objects, "views": views, "volumes": len(res),
+            "no_grasp": float(np.mean([not r.grasps for r in res])),
+            "pairs_median": float(np.median([r.counts["pairs"] for r in res])),
+            "free_poses_median": float(np.median([r.counts["free_poses"] for r in res])),
+            "grasps_mean": float(np.mean([len(r.grasps) for r in res])),
+            "planning_ms_median": float(np.median([r.timings_ms["total"] for r in res])),
+        }
+    return rows
+
+
+def recall_markdown(rows: dict) -> str:
+    lines = ["| objects | views | volumes | no grasp | pairs (median) | free poses (median) | grasps (mean) "
+             "| planning ms (median) |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows.values():
+        lines.append(f"| {r['objects']} | {r['views']} | {r['volumes']} | {100 * r['no_grasp']:.0f} % | "
+                     f"{r['pairs_median']:.0f} | {r['free_poses_median']:.0f} | {r['grasps_mean']:.1f} | "
+                     f"{r['planning_ms_median']:.0f} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=Path, help="folder of scene files (default: synthetic TSDFs)")
@@ -140,8 +190,17 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--markdown", action="store_true")
+    ap.add_argument("--recall", type=Path, help="folder of scene files: the recall study instead of timing")
+    ap.add_argument("--checkpoint", type=Path, default=ROOT / "assets" / "cpn.pt", help="for --recall")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.recall:
+        rows = recall(args.recall, args.profiles.split(",")[0], args.checkpoint, args.devices.split(",")[0])
+        print(json.dumps({"scenes": str(args.recall), "threads": args.threads, "loadavg": os.getloadavg(),
+                          "rows": rows}, indent=1))
+        if args.markdown:
+            print(recall_markdown(rows))
+        return
     devices = [d for d in args.devices.split(",") if d == "cpu" or torch.cuda.is_available()]
     results = {"scenes": "files " + str(args.scenes) if args.scenes else
                "synthetic (tests/eval/synthetic.py random_scene, view='top')",

@@ -1,10 +1,14 @@
-"""Hand collision check on a TSDF: count the hand's collision points in occupied space.
+"""Hand collision check on a TSDF: count the hand's collision points in blocked and doubtful space.
 
 The points are :func:`cpn_data.gripper.collision_points` (the surfaces of the
-hand's collision boxes). A point is occupied when it falls in a voxel with
-TSDF < 0 (unknown space, -1, included) or lies below the table top; points
-outside the grid but above the table count as free (the grid is the
-workspace; nothing is known to be there).
+hand's collision boxes). A point is **blocked** when it falls in a voxel with
+TSDF < 0 (observed inside, or never observed and occluded: see
+:mod:`cpn_eval.unknown`), lies below the table top, or lies inside a known
+static obstacle (oriented boxes, such as the tray's walls, given with the
+volume, inside the grid or not). A point in a never-observed voxel that
+:mod:`cpn_eval.unknown` calls speckle is free; one in a doubtful voxel is
+counted apart (**doubtful**). Other points outside the grid but above the
+table count as free (the grid is the workspace; nothing is known there).
 """
 from __future__ import annotations
 
@@ -18,6 +22,8 @@ from cpn_data.gripper import MAX_WIDTH, collision_points, hand_boxes
 TABLE_Z = 0.0
 # Hand points transformed per chunk (bounds the memory of one step to ~100 MB).
 _CHUNK_POINTS = 2_000_000
+# Occupancy codes summed over a pose's points: blocked points count in the high bits, doubtful in the low.
+_BLOCKED, _DOUBTFUL, _SHIFT = 1 << 16, 1, 16
 
 
 class HandPoints:
@@ -64,21 +70,33 @@ class HandPoints:
 
 
 class OccupancyLookup:
-    """Nearest-voxel occupancy of a TSDF: occupied = TSDF < 0, or below the table top.
+    """Nearest-voxel occupancy of a TSDF: blocked = TSDF < 0 (less speckle), or below the table top.
+
+    tsdf: (nx, ny, nz) float32; grid: its grid. speckle, doubtful: optional
+    (nx, ny, nz) bool masks of never-observed voxels (:mod:`cpn_eval.unknown`)
+    that are free and doubtful instead of blocked. obstacles: optional
+    :class:`Obstacles` (checked by :func:`count_hand_points`).
 
     The occupancy grid is padded by one voxel on every side; a point outside
-    the grid reads the pad voxel it is clamped to, which is occupied exactly
+    the grid reads the pad voxel it is clamped to, which is blocked exactly
     when its centre lies below the table top. Lookups take points already in
     voxel-cell units, ``(x - origin) / voxel_size``, so a pose transform can
     fold the scaling in (see :func:`count_occupied`).
     """
 
-    def __init__(self, tsdf: torch.Tensor, grid: Grid):
+    def __init__(self, tsdf: torch.Tensor, grid: Grid, speckle: torch.Tensor | None = None,
+                 doubtful: torch.Tensor | None = None, obstacles: "Obstacles | None" = None):
         n = grid.shape
         z = grid.origin[2] + (torch.arange(-1, n[2] + 1, device=tsdf.device) + 0.5) * grid.voxel_size
-        occ = (z < TABLE_Z).expand(n[0] + 2, n[1] + 2, n[2] + 2).clone()  # pad: below the table
-        occ[1:-1, 1:-1, 1:-1] = tsdf < 0
-        self._occ = occ.reshape(-1).to(torch.uint8)
+        occ = (z < TABLE_Z).expand(n[0] + 2, n[1] + 2, n[2] + 2).to(torch.int32) * _BLOCKED  # pad: below the table
+        inner = (tsdf < 0).to(torch.int32) * _BLOCKED
+        if speckle is not None:
+            inner[speckle] = 0
+        if doubtful is not None:
+            inner[doubtful] = _DOUBTFUL
+        occ[1:-1, 1:-1, 1:-1] = inner
+        self._occ = occ.reshape(-1)
+        self.obstacles = obstacles
         self._hi = torch.tensor(n, dtype=torch.float32, device=tsdf.device)  # clamp to [-1, n]
         self._strides = torch.tensor([(n[1] + 2) * (n[2] + 2), n[2] + 2, 1], dtype=torch.float32,
                                      device=tsdf.device)  # flat index in float32 is exact below 2^24 voxels
@@ -86,27 +104,84 @@ class OccupancyLookup:
         self.voxel_size = float(grid.voxel_size)
 
     def cells(self, cell: torch.Tensor) -> torch.Tensor:
-        """cell: (..., 3) points in voxel-cell units -> (...) uint8, 1 = occupied."""
+        """cell: (..., 3) points in voxel-cell units -> (...) int32 codes (2^16 blocked, 1 doubtful, 0 free)."""
         c = torch.floor(cell)
         c = torch.minimum(torch.maximum(c, c.new_tensor(-1.0)), self._hi) + 1.0  # padded index
         flat = torch.matmul(c, self._strides).to(torch.int64)
         return self._occ[flat]
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
-        """points: (..., 3) world, metres -> (...) bool occupied."""
-        return self.cells((points - self.origin) / self.voxel_size).bool()
+        """points: (..., 3) world, metres -> (...) bool blocked (obstacles not included)."""
+        return self.cells((points - self.origin) / self.voxel_size) >= _BLOCKED
 
 
-def count_occupied(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: torch.Tensor, opening: torch.Tensor,
-                   limit: int | None = None) -> torch.Tensor:
-    """Hand points in occupied space for each pose.
+class Obstacles:
+    """Known static obstacles as oriented boxes, world frame.
+
+    boxes: sequence of (T_world_box (4, 4), half_extents (3,)) in metres, the
+    form :meth:`cpn_data.simulation.Tray.walls` returns.
+    """
+
+    def __init__(self, boxes, device="cpu"):
+        T = np.asarray([b[0] for b in boxes], dtype=np.float32).reshape(-1, 4, 4)
+        half = np.asarray([b[1] for b in boxes], dtype=np.float32).reshape(-1, 3)
+        if len(T) != len(half) or np.any(half <= 0):
+            raise ValueError("obstacles: each box needs a 4x4 pose and three positive half extents")
+        self.R = torch.as_tensor(T[:, :3, :3], device=device)  # (B, 3, 3) R_world_box
+        self.t = torch.as_tensor(T[:, :3, 3], device=device)  # (B, 3)
+        self.half = torch.as_tensor(half, device=device)  # (B, 3)
+
+    def __len__(self) -> int:
+        return len(self.half)
+
+    def overlap(self, R_world_part: torch.Tensor, centre: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+        """Which oriented boxes (a hand part) overlap any obstacle (separating-axis test).
+
+        R_world_part: (M, 3, 3); centre: (M, 3) world; half: (3,) half extents. Returns (M,) bool.
+        """
+        hit = torch.zeros(len(centre), dtype=torch.bool, device=centre.device)
+        for Rb, tb, hb in zip(self.R, self.t, self.half):
+            R = R_world_part.transpose(1, 2) @ Rb  # (M, 3, 3) box axes in the part frame
+            t = (R_world_part.transpose(1, 2) @ (tb - centre)[:, :, None])[:, :, 0]  # (M, 3)
+            A = R.abs() + 1e-6
+            sep = (t.abs() > half + (A * hb).sum(-1)).any(-1)  # the part's axes
+            tb_frame = (R.transpose(1, 2) @ t[:, :, None])[:, :, 0]
+            sep |= (tb_frame.abs() > (A.transpose(1, 2) * half).sum(-1) + hb).any(-1)  # the obstacle's axes
+            for i in range(3):  # cross products of axis i of the part with axis j of the obstacle
+                i1, i2 = (i + 1) % 3, (i + 2) % 3
+                for j in range(3):
+                    j1, j2 = (j + 1) % 3, (j + 2) % 3
+                    ra = half[i1] * A[:, i2, j] + half[i2] * A[:, i1, j]
+                    rb = hb[j1] * A[:, i, j2] + hb[j2] * A[:, i, j1]
+                    sep |= (t[:, i2] * R[:, i1, j] - t[:, i1] * R[:, i2, j]).abs() > ra + rb
+            hit |= ~sep
+        return hit
+
+    def count(self, points: torch.Tensor) -> torch.Tensor:
+        """points: (m, P, 3) world -> (m,) int64 points inside any obstacle."""
+        inside = torch.zeros(points.shape[:2], dtype=torch.bool, device=points.device)
+        for Rb, tb, hb in zip(self.R, self.t, self.half):
+            local = (points - tb) @ Rb  # (m, P, 3) box frame
+            inside |= (local.abs() <= hb).all(-1)
+        return inside.sum(dim=1)
+
+
+def _part_box(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(centre (3,), half extents (3,)) of the axis-aligned box of (P, 3) points."""
+    lo, hi = points.min(dim=0).values, points.max(dim=0).values
+    return 0.5 * (lo + hi), 0.5 * (hi - lo) + 1e-4
+
+
+def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: torch.Tensor, opening: torch.Tensor,
+                      limit: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Hand points in blocked and in doubtful space for each pose.
 
     T_world_tcp: (M, 4, 4) float32 TCP poses; opening: (M,) finger openings (m).
     limit: when given, the check goes in stages (fingers, the palm's half
-    nearer the fingers, its far half) and each stage only sees the poses with
-    at most ``limit`` occupied points so far, so counts above ``limit`` are
-    lower bounds.
-    Returns (M,) int64.
+    nearer the fingers, its far half, the obstacles) and each stage only sees
+    the poses with at most ``limit`` blocked points so far, so counts above
+    ``limit`` are lower bounds (and so are those poses' doubtful counts).
+    Returns (blocked (M,), doubtful (M,)) int64.
     """
     vs = lookup.voxel_size
     R = T_world_tcp[:, :3, :3] / vs  # world rotation and voxel scaling in one
@@ -128,6 +203,33 @@ def count_occupied(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: torch
     zero = torch.zeros_like(t)
     half = len(hand.palm) // 2
     for part in (hand.palm[:half], hand.palm[half:]):  # the palm's half nearer the fingers first
-        rows = all_rows if limit is None else all_rows[n <= limit]
+        rows = all_rows if limit is None else all_rows[(n >> _SHIFT) <= limit]
         n[rows] += count(part, rows, zero)
-    return n
+    blocked, doubtful = n >> _SHIFT, n & (_BLOCKED - 1)
+    if lookup.obstacles is not None and len(lookup.obstacles) and len(R):
+        blocked = blocked + _obstacle_points(lookup.obstacles, hand, T_world_tcp, opening,
+                                             all_rows if limit is None else all_rows[blocked <= limit])
+    return blocked, doubtful
+
+
+def _obstacle_points(obstacles: Obstacles, hand: HandPoints, T: torch.Tensor, opening: torch.Tensor,
+                     rows: torch.Tensor) -> torch.Tensor:
+    """(M,) hand points inside obstacles; only the poses in ``rows`` whose part boxes overlap one are counted."""
+    out = torch.zeros(len(T), dtype=torch.int64, device=T.device)
+    Rw, tw = T[rows, :3, :3], T[rows, :3, 3]
+    shift = ((opening[rows] - MAX_WIDTH) / 2.0)[:, None] * Rw[:, :, 1]
+    for points, offset in ((hand.palm, torch.zeros_like(shift)), (hand.left, shift), (hand.right, -shift)):
+        centre, half = _part_box(points)
+        near = obstacles.overlap(Rw, tw + offset + (Rw @ centre), half)
+        if near.any():
+            r = near.nonzero()[:, 0]
+            world = torch.baddbmm((tw[r] + offset[r])[:, None, :], points.expand(len(r), -1, -1),
+                                  Rw[r].transpose(1, 2))
+            out[rows[r]] += obstacles.count(world)
+    return out
+
+
+def count_occupied(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: torch.Tensor, opening: torch.Tensor,
+                   limit: int | None = None) -> torch.Tensor:
+    """(M,) int64 hand points in blocked space for each pose (:func:`count_hand_points` without the doubtful)."""
+    return count_hand_points(lookup, hand, T_world_tcp, opening, limit)[0]

@@ -1,6 +1,8 @@
 """Contact sampling on a TSDF: surface points and their opposite contacts.
 
-For every marching-cubes vertex p1 of the smoothed TSDF, the outward normal n1
+Marching cubes runs at ``detect.mc_step`` and, below ``detect.fine_mc_height``
+(low objects, whose short sides would otherwise get one row of vertices or
+none), at step 1. For every vertex p1 of the smoothed TSDF, the outward normal n1
 is the smoothed TSDF's gradient there (central differences, one voxel either
 side, read trilinearly); the opposite contact p2 is the first point along -n1
 where the smoothed TSDF turns from negative (inside) to positive (free), searched
@@ -95,34 +97,53 @@ def surface_vertices(smoothed: np.ndarray, step: int, k0: int = 0) -> tuple[np.n
     return verts.astype(np.float32), faces.astype(np.int64)
 
 
-def sample_contacts(volume: Volume, cfg, device=None) -> Contacts:
+def banded_vertices(smoothed: np.ndarray, step: int, k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes of ``smoothed[:, :, k0:]``: at step 1 up to voxel layer k1, at ``step`` above it.
+
+    Returns vertices (V, 3) float32 (continuous voxel coordinates of the full
+    grid) and faces (F, 3) int64 of both bands (the layer k1 is in both).
+    """
+    if k1 <= k0 or step == 1:
+        return surface_vertices(smoothed, step, k0)
+    low_v, low_f = surface_vertices(smoothed[:, :, :k1 + 1], 1, k0)
+    high_v, high_f = surface_vertices(smoothed, step, k1)
+    return np.concatenate([low_v, high_v]), np.concatenate([low_f, high_f + len(low_v)])
+
+
+def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | None = None) -> Contacts:
     """Contact pairs of a TSDF (the detector's first stage).
 
     volume: :class:`cpn_eval.volume.Volume`. cfg: the full
     :class:`cpn_data.config.Config` (uses ``cfg.tsdf.smooth_kernel``,
     ``cfg.tsdf.smooth_sigma2`` and ``cfg.detect``). device: torch device for
-    the work (default: where the TSDF is). Vertices below
-    ``detect.min_contact_z`` (world, metres) are skipped: no grasp centred
-    there clears the table. Returns :class:`Contacts`.
+    the work (default: where the TSDF is). surface: optional (nx, ny, nz)
+    float32 TSDF on that device to find the surface in instead of the volume's
+    (the detector passes it with its speckle filled, :mod:`cpn_eval.unknown`);
+    ``Contacts.tsdf`` stays the volume's. Vertices below
+    ``detect.min_contact_z`` (world, metres) are skipped: even with the
+    deepest grasp depth the fingertips would not clear the table. Returns
+    :class:`Contacts`.
     """
     d = cfg.detect
     grid = volume.grid
     raw = volume.tensor(device)
     device = raw.device
+    surface = raw if surface is None else surface.to(device=device, dtype=torch.float32)
     vs = grid.voxel_size
     origin = torch.tensor(grid.origin, dtype=torch.float32, device=device)
     timings = {}
 
     # 1. Gaussian smoothing
     t = time.perf_counter()
-    smoothed = gaussian_smooth(raw, cfg.tsdf.smooth_kernel, cfg.tsdf.smooth_sigma2)
+    smoothed = gaussian_smooth(surface, cfg.tsdf.smooth_kernel, cfg.tsdf.smooth_sigma2)
     sync_device(device)
     timings["smoothing"] = 1e3 * (time.perf_counter() - t)
 
-    # 2. marching cubes, above min_contact_z only
+    # 2. marching cubes, above min_contact_z only, finer below fine_mc_height
     t = time.perf_counter()
-    k0 = int(np.clip(np.floor((d.min_contact_z - grid.origin[2]) / vs - 0.5), 0, grid.shape[2] - 1))
-    verts, faces = surface_vertices(smoothed.cpu().numpy(), d.mc_step, k0)
+    layer = lambda z: int(np.clip(np.floor((z - grid.origin[2]) / vs - 0.5), 0, grid.shape[2] - 1))  # noqa: E731
+    verts, faces = banded_vertices(smoothed.cpu().numpy(), d.mc_step, layer(d.min_contact_z),
+                                   layer(d.fine_mc_height))
     u1 = torch.as_tensor(verts, device=device)
     u1 = u1[grid.origin[2] + (u1[:, 2] + 0.5) * vs >= d.min_contact_z]
     timings["marching_cubes"] = 1e3 * (time.perf_counter() - t)

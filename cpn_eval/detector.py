@@ -5,21 +5,22 @@
 every phase. It knows nothing of the simulator, so a ROS node or any robot
 program can wrap it:
 
-1. contact sampling (:func:`cpn_eval.contacts.sample_contacts`): smoothing,
-   marching cubes, ray search for the opposite contacts;
-2. scoring (:mod:`cpn_eval.scorers`): ``network`` time;
+0. never-observed voxels split into speckle, doubtful and occluded
+   (:mod:`cpn_eval.unknown`; part of the ``smoothing`` time);
+1. contact sampling (:func:`cpn_eval.contacts.sample_contacts`) on the TSDF
+   with its speckle filled: smoothing, marching cubes, ray search for the
+   opposite contacts;
+2. scoring (:mod:`cpn_eval.scorers`) on the TSDF as given: ``network`` time;
 3. approach selection: the best ``detect.top_fraction`` of the pairs (at least
-   ``detect.min_pairs``), ``detect.approaches`` approach vectors evenly spaced
-   around each grasp vector, those from below the table dropped, the hand's
-   collision points counted in occupied voxels, collision-free poses kept and
-   the best ``detect.pose_fraction`` (at least ``detect.min_poses``) by free
-   points (then score) go on;
+   ``detect.min_pairs``), ``detect.approaches`` approach vectors spread over
+   the arc that does not come from below the table, a grasp depth where the
+   fingertips would touch the table (:mod:`cpn_eval.poses`), the hand's
+   collision points counted in blocked and doubtful space
+   (:mod:`cpn_eval.collision`; known obstacles such as the tray's walls
+   included); poses with at most ``detect.max_occupied`` blocked points are
+   free, and the best ``detect.pose_fraction`` of the checked poses (at least
+   ``detect.min_poses``) by fewest doubtful points, then score, go on;
 4. non-maximum suppression over position and orientation.
-
-"From below the table": an approach vector whose z component exceeds
-``detect.max_approach_z`` (the hand would come up from under the table top),
-or a pose whose hand base (the TCP moved back by HAND_DEPTH) lies below the
-table top z = 0.
 """
 from __future__ import annotations
 
@@ -31,11 +32,13 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from cpn_data.geometry import approach_directions, matrix_to_quat, quat_to_matrix
-from cpn_data.gripper import HAND_DEPTH, MAX_WIDTH
-from cpn_eval.collision import TABLE_Z, HandPoints, OccupancyLookup, count_occupied
+from cpn_data.geometry import matrix_to_quat, quat_to_matrix
+from cpn_data.gripper import MAX_WIDTH
+from cpn_eval.collision import HandPoints, Obstacles, OccupancyLookup, count_hand_points
 from cpn_eval.contacts import Contacts, sample_contacts, sync_device
 from cpn_eval.nms import nms
+from cpn_eval.poses import DepthRule, approach_arc
+from cpn_eval.unknown import UnknownSpace, classify_unknown
 from cpn_eval.volume import Volume
 
 PHASES = ("smoothing", "marching_cubes", "ray_search", "network", "approach_collision", "nms")
@@ -45,11 +48,14 @@ PHASES = ("smoothing", "marching_cubes", "ray_search", "network", "approach_coll
 class Grasp:
     """A 7-DoF grasp, world frame, TCP convention of DESIGN.md section 3.
 
-    position: (3,) TCP (midway between the contacts), metres. quaternion:
+    position: (3,) TCP, metres: midway between the contacts, or moved back
+    along the approach by a grasp depth (:mod:`cpn_eval.poses`). quaternion:
     (4,) (x, y, z, w) of T_world_tcp (z = approach, y = closing axis p1 -> p2).
     width: |p2 - p1| (m); the hand opens to width + ``detect.width_margin``
     (at most MAX_WIDTH) before closing. score: the scorer's score in [0, 1].
-    free_points: hand collision points in free space.
+    contacts: (2, 3) p1, p2, world frame (None: on the closing line through
+    the TCP, as :attr:`contact_points` gives them). free_points: hand
+    collision points in free space; doubtful_points: in doubtful space.
     """
 
     position: np.ndarray
@@ -57,6 +63,8 @@ class Grasp:
     width: float
     score: float
     free_points: int = 0
+    contacts: np.ndarray | None = None
+    doubtful_points: int = 0
 
     @property
     def pose(self) -> np.ndarray:
@@ -71,15 +79,26 @@ class Grasp:
         """(3,) unit approach vector (the TCP z axis), world frame."""
         return quat_to_matrix(self.quaternion)[:, 2]
 
+    @property
+    def contact_points(self) -> np.ndarray:
+        """(2, 3) the contacts p1, p2 (world, metres); without stored contacts, width apart on the closing line."""
+        if self.contacts is not None:
+            return np.asarray(self.contacts, dtype=np.float64)
+        y = quat_to_matrix(self.quaternion)[:, 1]
+        return np.stack([self.position - 0.5 * self.width * y, self.position + 0.5 * self.width * y])
+
     def to_dict(self) -> dict:
         """The grasps-JSON entry of DESIGN.md section 4."""
         return {"position": [float(v) for v in self.position], "quaternion": [float(v) for v in self.quaternion],
-                "width": float(self.width), "score": float(self.score)}
+                "width": float(self.width), "score": float(self.score),
+                "contacts": [[float(v) for v in p] for p in self.contact_points]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Grasp":
+        contacts = d.get("contacts")
         return cls(np.asarray(d["position"], dtype=np.float64), np.asarray(d["quaternion"], dtype=np.float64),
-                   float(d["width"]), float(d["score"]))
+                   float(d["width"]), float(d["score"]),
+                   contacts=None if contacts is None else np.asarray(contacts, dtype=np.float64).reshape(2, 3))
 
 
 class Detection(NamedTuple):
@@ -88,8 +107,9 @@ class Detection(NamedTuple):
     grasps: list of :class:`Grasp`, best first; timings_ms: each of PHASES
     and ``total`` (milliseconds); contacts: the sampled pairs; counts: pairs,
     top_pairs (scored best, to approach selection), poses (approaches above
-    the table, collision-checked), free_poses (within ``max_occupied``),
-    kept_poses (to NMS), grasps.
+    the table, collision-checked), deep_poses (of those, with a grasp depth),
+    free_poses (within ``max_occupied``), kept_poses (to NMS), grasps,
+    unknown / speckle / doubtful (voxels).
     """
 
     grasps: list
@@ -117,22 +137,36 @@ class GraspDetector:
         self.cfg = cfg
         device = device if device is not None else getattr(scorer, "device", None)
         self.device = torch.device(device) if device is not None else None
-        self._hands = {torch.device("cpu"): HandPoints(cfg.detect.collision_spacing)}  # built once (reads meshes)
+        hand = HandPoints(cfg.detect.collision_spacing)  # built once (reads meshes)
+        self._hands = {torch.device("cpu"): (hand, DepthRule(hand, cfg.detect.table_clearance,
+                                                             cfg.detect.pad_margin))}
 
-    def _hand(self, device: torch.device) -> HandPoints:
+    def _hand(self, device: torch.device) -> tuple[HandPoints, DepthRule]:
         if device not in self._hands:
-            self._hands[device] = self._hands[torch.device("cpu")].to(device)
+            hand = self._hands[torch.device("cpu")][0].to(device)
+            self._hands[device] = (hand, DepthRule(hand, self.cfg.detect.table_clearance, self.cfg.detect.pad_margin))
         return self._hands[device]
 
-    def detect(self, volume: Volume) -> Detection:
-        """volume: :class:`cpn_eval.volume.Volume`. Returns :class:`Detection` (grasps best first, timings)."""
+    def detect(self, volume: Volume, obstacles=None) -> Detection:
+        """Grasps on a TSDF.
+
+        volume: :class:`cpn_eval.volume.Volume`. obstacles: optional known
+        static obstacles, a sequence of (T_world_box (4, 4), half_extents (3,))
+        in metres (e.g. :meth:`cpn_data.simulation.Tray.walls`); the hand must
+        stay out of them. Returns :class:`Detection` (grasps best first, timings).
+        """
         d = self.cfg.detect
         if hasattr(self.scorer, "check_volume"):
             self.scorer.check_volume(volume)
         start = time.perf_counter()
-        contacts = sample_contacts(volume, self.cfg, self.device)
+        raw = volume.tensor(self.device)
+        device = raw.device
+        unknown = classify_unknown(raw, d, volume.grid.voxel_size, volume.weights_tensor(device))
+        sync_device(device)
+        t_unknown = 1e3 * (time.perf_counter() - start)
+        contacts = sample_contacts(volume, self.cfg, device, surface=unknown.cleaned)
         timings = dict(contacts.timings_ms)
-        device = contacts.tsdf.device
+        timings["smoothing"] += t_unknown
 
         # 2. scores
         t = time.perf_counter()
@@ -145,36 +179,40 @@ class GraspDetector:
 
         # 3. approaches and collisions
         t = time.perf_counter()
-        counts = {"pairs": len(contacts)}
-        T, width, score, free, a_z = self._poses(volume, contacts, scores, counts)
+        counts = {"pairs": len(contacts), "unknown": int(unknown.unknown.sum()),
+                  "speckle": int(unknown.speckle.sum()), "doubtful": int(unknown.doubtful.sum())}
+        obstacles = Obstacles(obstacles, device) if obstacles is not None and len(obstacles) else None
+        p = self._poses(volume, contacts, scores, unknown, obstacles, counts)
         sync_device(device)
         timings["approach_collision"] = 1e3 * (time.perf_counter() - t)
 
         # 4. non-maximum suppression, best score first
         t = time.perf_counter()
-        order = np.lexsort((a_z, -free, -score))
-        T, width, score, free = T[order], width[order], score[order], free[order]
+        order = np.lexsort((p["a_z"], -p["free"], -p["score"]))
+        p = {k: v[order] for k, v in p.items()}
+        T = p["T"]
         kept = nms(T[:, :3, 3], T[:, :3, :3], d.nms_radius, math.radians(d.nms_angle), d.max_grasps)
         quats = matrix_to_quat(T[kept, :3, :3]) if len(kept) else np.zeros((0, 4))
-        grasps = [Grasp(T[i, :3, 3].copy(), q, float(width[i]), float(score[i]), int(free[i]))
-                  for i, q in zip(kept, quats)]
+        grasps = [Grasp(T[i, :3, 3].copy(), q, float(p["width"][i]), float(p["score"][i]), int(p["free"][i]),
+                        p["contacts"][i].copy(), int(p["doubtful"][i])) for i, q in zip(kept, quats)]
         timings["nms"] = 1e3 * (time.perf_counter() - t)
         timings["total"] = 1e3 * (time.perf_counter() - start)
         counts["grasps"] = len(grasps)
         return Detection(grasps, timings, contacts, counts)
 
-    def _poses(self, volume: Volume, contacts: Contacts, scores: torch.Tensor, counts: dict):
-        """Collision-free poses of the best pairs, as numpy: T (M, 4, 4), width, score, free points, approach z.
-
-        Fills ``counts`` (top_pairs, poses, free_poses, kept_poses).
-        """
+    def _poses(self, volume: Volume, contacts: Contacts, scores: torch.Tensor, unknown: UnknownSpace,
+               obstacles: Obstacles | None, counts: dict) -> dict:
+        """Collision-free poses of the best pairs, as numpy arrays: T (M, 4, 4), width, score, free and doubtful
+        points, contacts (M, 2, 3), approach z. Fills ``counts`` (top_pairs, poses, deep_poses, free_poses,
+        kept_poses)."""
         d = self.cfg.detect
         device = scores.device
-        hand = self._hand(device)
-        empty = (np.zeros((0, 4, 4)), np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
-        counts.update(top_pairs=0, poses=0, free_poses=0, kept_poses=0)
+        hand, depth_rule = self._hand(device)
+        counts.update(top_pairs=0, poses=0, deep_poses=0, free_poses=0, kept_poses=0)
+        out = {"T": np.zeros((0, 4, 4)), "width": np.zeros(0), "score": np.zeros(0), "free": np.zeros(0, np.int64),
+               "doubtful": np.zeros(0, np.int64), "contacts": np.zeros((0, 2, 3)), "a_z": np.zeros(0)}
         if len(contacts) == 0:
-            return empty
+            return out
 
         # the best pairs
         k = _count(d.top_fraction, d.min_pairs, len(contacts))
@@ -182,39 +220,43 @@ class GraspDetector:
         p1, p2 = contacts.p1[top].double(), contacts.p2[top].double()
         width = torch.linalg.norm(p2 - p1, dim=-1)  # (K,)
         y = (p2 - p1) / width[:, None]
-        centre = 0.5 * (p1 + p2)
 
-        # approach vectors, those from below the table dropped
-        z = torch.as_tensor(approach_directions(y.cpu().numpy(), d.approaches), device=device)  # (K, A, 3)
-        y = y[:, None].expand_as(z)
-        centre = centre[:, None].expand_as(z)
-        base_z = centre[..., 2] - HAND_DEPTH * z[..., 2]
-        ok = (z[..., 2] <= d.max_approach_z) & (base_z >= TABLE_Z)  # (K, A)
-        pair = torch.arange(k, device=device)[:, None].expand_as(ok)[ok]  # (M,)
-        z, y, centre = z[ok], y[ok], centre[ok]
+        # approach vectors over the reachable arc, then the grasp depth (cpn_eval.poses)
+        z = approach_arc(y, d.approaches, d.max_approach_z)  # (K, A, 3)
+        pair = torch.arange(k, device=device)[:, None].expand(z.shape[:2]).reshape(-1)  # (K * A,)
+        z = z.reshape(-1, 3)
+        up = z[:, 2] <= d.max_approach_z + 1e-9  # rounding at the arc's ends
+        z, pair = z[up], pair[up]
+        R = torch.stack([torch.linalg.cross(y[pair], z), y[pair], z], dim=2)  # (M, 3, 3) columns x, y, z
+        centre = 0.5 * (p1 + p2)[pair]
+        opening = (width[pair] + d.width_margin).clamp(max=MAX_WIDTH)
+        depth, ok = depth_rule(R, centre, opening)
+        R, centre, opening, depth, pair = R[ok], centre[ok], opening[ok], depth[ok], pair[ok]
         T = torch.zeros((len(pair), 4, 4), dtype=torch.float32, device=device)
-        T[:, :3, 0] = torch.linalg.cross(y, z).float()
-        T[:, :3, 1] = y.float()
-        T[:, :3, 2] = z.float()
-        T[:, :3, 3] = centre.float()
+        T[:, :3, :3] = R.float()
+        T[:, :3, 3] = (centre - depth[:, None] * R[:, :, 2]).float()
         T[:, 3, 3] = 1.0
 
-        # collision check: hand points in occupied voxels
-        opening = (width[pair] + d.width_margin).clamp(max=MAX_WIDTH).float()
-        lookup = OccupancyLookup(contacts.tsdf, volume.grid)
-        occupied = count_occupied(lookup, hand, T, opening, limit=d.max_occupied)
-        free_mask = occupied <= d.max_occupied
+        # collision check: hand points in blocked (and doubtful) space
+        lookup = OccupancyLookup(contacts.tsdf, volume.grid, unknown.speckle, unknown.doubtful, obstacles)
+        blocked, doubtful = count_hand_points(lookup, hand, T, opening.float(), limit=d.max_occupied)
+        free_mask = blocked <= d.max_occupied
         n_checked = len(pair)
-        T, pair, occupied = T[free_mask], pair[free_mask], occupied[free_mask]
-        counts.update(top_pairs=k, poses=n_checked, free_poses=len(pair))
+        counts.update(top_pairs=k, poses=n_checked, deep_poses=int((depth > 0).sum()))
+        T, pair, blocked, doubtful = T[free_mask], pair[free_mask], blocked[free_mask], doubtful[free_mask]
+        counts["free_poses"] = len(pair)
         if len(pair) == 0:
-            return empty
+            return out
 
-        # keep the top share of the checked poses by free points, then score, then the more top-down
+        # keep the top share of the checked poses by fewest doubtful points, then score, then the more top-down
         T = T.double().cpu().numpy()
-        free = (len(hand) - occupied).cpu().numpy()
+        doubtful = doubtful.cpu().numpy()
+        free = len(hand) - blocked.cpu().numpy() - doubtful
         score = best[pair].double().cpu().numpy()
         a_z = T[:, 2, 2]
-        order = np.lexsort((a_z, -score, -free))[:_count(d.pose_fraction, d.min_poses, n_checked)]
+        order = np.lexsort((a_z, -score, doubtful))[:_count(d.pose_fraction, d.min_poses, n_checked)]
         counts["kept_poses"] = len(order)
-        return T[order], width[pair].cpu().numpy()[order], score[order], free[order], a_z[order]
+        pair = pair.cpu().numpy()
+        both = torch.stack([p1, p2], dim=1).cpu().numpy()  # (K, 2, 3)
+        return {"T": T[order], "width": width.cpu().numpy()[pair][order], "score": score[order],
+                "free": free[order], "doubtful": doubtful[order], "contacts": both[pair][order], "a_z": a_z[order]}

@@ -27,12 +27,15 @@ class Volume:
     distance / truncation clipped to [-1, 1], positive in observed free space,
     -1 where never observed. grid: its :class:`cpn_data.grid.Grid` (origin of
     the min corner in the world frame, metres; shape == tsdf.shape; voxel size
-    in metres). truncation: metres.
+    in metres). truncation: metres. weights: optional (nx, ny, nz) fusion
+    weights (0 = never observed); without them the detector takes TSDF = -1
+    as never observed.
     """
 
     tsdf: object
     grid: Grid
     truncation: float
+    weights: object = None
 
     def __post_init__(self):
         shape = tuple(self.tsdf.shape)
@@ -40,6 +43,8 @@ class Volume:
             raise InputError(f"TSDF volume must be (nx, ny, nz), got shape {shape}")
         if shape != tuple(self.grid.shape):
             raise InputError(f"TSDF volume shape {shape} does not match its grid {tuple(self.grid.shape)}")
+        if self.weights is not None and tuple(self.weights.shape) != shape:
+            raise InputError(f"TSDF weights shape {tuple(self.weights.shape)} does not match the TSDF {shape}")
         if min(shape) < 2:
             raise InputError(f"TSDF volume needs at least 2 voxels along each axis, got {shape}")
         if not (self.grid.voxel_size > 0 and self.truncation > 0):
@@ -47,18 +52,19 @@ class Volume:
                              f"{self.truncation}")
 
     @classmethod
-    def from_arrays(cls, tsdf, origin, voxel_size: float, truncation: float) -> "Volume":
-        """Build from a (nx, ny, nz) array, its (3,) origin (m), voxel size (m) and truncation (m)."""
+    def from_arrays(cls, tsdf, origin, voxel_size: float, truncation: float, weights=None) -> "Volume":
+        """Build from a (nx, ny, nz) array, its (3,) origin (m), voxel size (m), truncation (m) and optional
+        fusion weights."""
         shape = tuple(int(n) for n in tsdf.shape)
         origin = tuple(float(v) for v in np.asarray(origin, dtype=np.float64).reshape(-1))
         if len(origin) != 3:
             raise InputError(f"origin must have three values, got {list(origin)}")
-        return cls(tsdf, Grid(origin, shape, float(voxel_size)), float(truncation))
+        return cls(tsdf, Grid(origin, shape, float(voxel_size)), float(truncation), weights)
 
     @classmethod
     def from_tsdf(cls, fusion) -> "Volume":
         """From a :class:`cpn_data.tsdf.TSDFVolume` after fusing depth images (its device is kept)."""
-        return cls(fusion.values_tensor(), fusion.grid, float(fusion.truncation))
+        return cls(fusion.values_tensor(), fusion.grid, float(fusion.truncation), fusion.weights())
 
     def tensor(self, device=None) -> torch.Tensor:
         """(nx, ny, nz) float32 tensor on ``device`` (default: where the TSDF already is)."""
@@ -67,6 +73,12 @@ class Volume:
         if not bool(torch.isfinite(t).all()):
             raise InputError("TSDF volume holds NaN or infinite values")
         return t
+
+    def weights_tensor(self, device) -> torch.Tensor | None:
+        """(nx, ny, nz) float32 fusion weights on ``device``, or None where the volume has none."""
+        if self.weights is None:
+            return None
+        return torch.as_tensor(self.weights).to(device=device, dtype=torch.float32)
 
 
 class Sampler:

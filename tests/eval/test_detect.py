@@ -40,7 +40,8 @@ def test_detect_file_writes_the_grasps_json(scene, tmp_path):
     data = json.loads(out.read_text())
     assert summary["volume"] == data["volume"] == "tsdf/4" and summary["grasps"] == len(data["grasps"]) > 0
     g = data["grasps"][0]
-    assert set(g) == {"position", "quaternion", "width", "score"}
+    assert set(g) == {"position", "quaternion", "width", "score", "contacts"}
+    assert abs(np.linalg.norm(np.subtract(*g["contacts"])) - g["width"]) < 1e-6
     assert abs(g["width"] - 0.04) < 0.005 and abs(np.linalg.norm(g["quaternion"]) - 1) < 1e-6
     assert all(data["timing_ms"][p] > 0 for p in PHASES) and data["timing_ms"]["total"] > 0
     assert data["config"]["detect"]["approaches"] == 32

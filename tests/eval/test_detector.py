@@ -128,9 +128,14 @@ def test_random_scorer_is_repeatable(clutter):
 def test_grasp_dict_round_trip():
     g = Grasp(np.array([0.1, 0.2, 0.03]), np.array([0.0, 1.0, 0.0, 0.0]), 0.04, 0.9)
     d = g.to_dict()
-    assert set(d) == {"position", "quaternion", "width", "score"}
+    assert set(d) == {"position", "quaternion", "width", "score", "contacts"}
+    np.testing.assert_allclose(d["contacts"], [[0.1, 0.18, 0.03], [0.1, 0.22, 0.03]], atol=1e-12)  # p1 -> p2 along y
     h = Grasp.from_dict(d)
     np.testing.assert_allclose(h.pose, g.pose)
+    np.testing.assert_allclose(h.contacts, d["contacts"])
+    deep = Grasp(g.position, g.quaternion, 0.04, 0.9, contacts=np.array([[0.1, 0.22, 0.025], [0.1, 0.18, 0.025]]))
+    np.testing.assert_allclose(Grasp.from_dict(deep.to_dict()).contact_points, deep.contacts)
+    assert Grasp.from_dict({k: d[k] for k in ("position", "quaternion", "width", "score")}).contacts is None
     np.testing.assert_allclose(g.approach, [0.0, 0.0, -1.0], atol=1e-12)  # pi about y: z points down
 
 

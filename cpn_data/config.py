@@ -210,14 +210,16 @@ class TrainConfig:
 @dataclass(frozen=True)
 class DetectConfig:
     mc_step: int = 2  # marching-cubes step size (voxels)
-    fine_mc_height: float = 0.03  # below this world height (m) marching cubes runs at step 1: low objects
+    low_height: float = 0.02  # surface vertices below this world height (m) with tilted normals also search
+    #   for the opposite contact along a level ray (low objects are grasped with a level closing axis)
     min_contact_z: float = 0.005  # surface vertices below this world height (m) are skipped: the table, and
     #   contacts so low that even the deepest grasp depth leaves the fingertips on the table
     ray_steps: int = 50  # samples along the inverse normal
     ray_min: float = 0.01  # search start (m) along the inverse normal; the paper's code starts at 0.01
     ray_max: float = 0.08  # search end (m): the gripper's max width
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
-    min_pairs: int = 32  # at least this many pairs go on, whatever the fraction
+    min_pairs: int = 32  # at least this many pairs go on, whatever the fraction ...
+    max_top_pairs: int = 48  # ... and at most this many (each gets `approaches` poses to collision-check)
     approaches: int = 32  # approach vectors per pair, spread over the arc not coming from below the table
     max_approach_z: float = 0.0  # approach vectors' z component at most this (0: none pointing up)
     table_clearance: float = 0.002  # grasp depth: the TCP moves back until the hand's lowest point is this far
@@ -227,7 +229,7 @@ class DetectConfig:
     collision_spacing: float = 0.005  # spacing (m) of the hand's collision points on its box faces
     max_occupied: int = 0  # a pose with more hand points in blocked space (TSDF < 0 less speckle and doubtful
     #   space, the table, known obstacles) is dropped
-    speckle_radius: int = 2  # never-observed voxels are judged by their (2r+1)^3 neighbourhood (voxels) ...
+    speckle_radius: int = 1  # never-observed voxels are judged by the 2^3-voxel blocks within this many blocks ...
     speckle_unknown: float = 0.5  # ... speckle (free) where at most this share of it is unknown ...
     speckle_free: float = 0.5  # ... and at least this share of its observed part is free
     doubt_distance: float = 0.015  # other unknown voxels this far (m) from every observed-occupied one: doubtful
@@ -238,10 +240,12 @@ class DetectConfig:
     max_grasps: int = 50  # grasps returned at most
 
     def __post_init__(self):
-        _positive(self, "detect", "mc_step", "ray_steps", "ray_max", "top_fraction", "approaches",
+        _positive(self, "detect", "mc_step", "ray_steps", "ray_max", "top_fraction", "approaches", "max_top_pairs",
                   "collision_spacing", "pose_fraction", "nms_angle", "max_grasps", "doubt_distance")
         _nonnegative(self, "detect", "ray_min", "min_pairs", "width_margin", "max_occupied", "min_poses",
-                     "nms_radius", "fine_mc_height", "table_clearance", "pad_margin", "speckle_radius")
+                     "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius")
+        if self.speckle_radius > 1:  # cpn_eval.unknown packs two counts of a neighbourhood into one float32
+            raise ConfigError(f"detect.speckle_radius must be 0 or 1, got {self.speckle_radius!r}")
         for name in ("speckle_unknown", "speckle_free"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"detect.{name} must be in [0, 1], got {getattr(self, name)!r}")

@@ -97,17 +97,18 @@ class OccupancyLookup:
         occ[1:-1, 1:-1, 1:-1] = inner
         self._occ = occ.reshape(-1)
         self.obstacles = obstacles
-        self._hi = torch.tensor(n, dtype=torch.float32, device=tsdf.device)  # clamp to [-1, n]
+        self._lo = torch.full((3,), -1.0, device=tsdf.device)  # clamp to [-1, n]
+        self._hi = torch.tensor(n, dtype=torch.float32, device=tsdf.device)
         self._strides = torch.tensor([(n[1] + 2) * (n[2] + 2), n[2] + 2, 1], dtype=torch.float32,
                                      device=tsdf.device)  # flat index in float32 is exact below 2^24 voxels
+        self._offset = float(self._strides.sum())  # + 1 on each axis: the pad
         self.origin = torch.tensor(grid.origin, dtype=torch.float32, device=tsdf.device)
         self.voxel_size = float(grid.voxel_size)
 
     def cells(self, cell: torch.Tensor) -> torch.Tensor:
         """cell: (..., 3) points in voxel-cell units -> (...) int32 codes (2^16 blocked, 1 doubtful, 0 free)."""
-        c = torch.floor(cell)
-        c = torch.minimum(torch.maximum(c, c.new_tensor(-1.0)), self._hi) + 1.0  # padded index
-        flat = torch.matmul(c, self._strides).to(torch.int64)
+        c = torch.floor(cell).clamp_(min=self._lo, max=self._hi)
+        flat = torch.matmul(c, self._strides).add_(self._offset).to(torch.int64)  # padded flat index
         return self._occ[flat]
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:

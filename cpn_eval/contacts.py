@@ -1,8 +1,9 @@
 """Contact sampling on a TSDF: surface points and their opposite contacts.
 
-Marching cubes runs at ``detect.mc_step`` and, below ``detect.fine_mc_height``
-(low objects, whose short sides would otherwise get one row of vertices or
-none), at step 1. For every vertex p1 of the smoothed TSDF, the outward normal n1
+Marching cubes runs at ``detect.mc_step`` from the first voxel layer at or
+above ``detect.min_contact_z`` (so a low object's short sides get a row of
+vertices as low as allowed). For every vertex p1 of the smoothed TSDF, the
+outward normal n1
 is the smoothed TSDF's gradient there (central differences, one voxel either
 side, read trilinearly); the opposite contact p2 is the first point along -n1
 where the smoothed TSDF turns from negative (inside) to positive (free), searched
@@ -10,7 +11,11 @@ at ``detect.ray_steps`` samples between ``detect.ray_min`` and
 ``detect.ray_max`` and interpolated linearly between the two samples that
 bracket the crossing. A ray that starts outside (the first sample is not
 negative) or never reaches free space within ``ray_max`` is dropped, so every
-pair is at most the gripper's maximum width wide.
+pair is at most the gripper's maximum width wide. A vertex below
+``detect.low_height`` whose normal is 10 to 60 degrees from level casts a
+second, level ray (along -n1 with its z part removed): a low object is grasped with a
+level closing axis, since a tilted one drops the lower finger into the table,
+and its sides' normals lean where the object meets the table.
 
 Everything runs in torch on the volume's device except marching cubes
 (scikit-image, on the CPU).
@@ -26,6 +31,10 @@ from skimage.measure import marching_cubes
 
 from cpn_data.tsdf import gaussian_smooth
 from cpn_eval.volume import Sampler, Volume
+
+# A low vertex casts a level ray too when its normal's |z| lies in this range: 10 to 60 deg from level (a
+# more level normal's own ray is level already).
+LEVEL_RAY_NZ = (0.174, 0.866)
 
 
 @dataclass
@@ -97,19 +106,6 @@ def surface_vertices(smoothed: np.ndarray, step: int, k0: int = 0) -> tuple[np.n
     return verts.astype(np.float32), faces.astype(np.int64)
 
 
-def banded_vertices(smoothed: np.ndarray, step: int, k0: int, k1: int) -> tuple[np.ndarray, np.ndarray]:
-    """Marching cubes of ``smoothed[:, :, k0:]``: at step 1 up to voxel layer k1, at ``step`` above it.
-
-    Returns vertices (V, 3) float32 (continuous voxel coordinates of the full
-    grid) and faces (F, 3) int64 of both bands (the layer k1 is in both).
-    """
-    if k1 <= k0 or step == 1:
-        return surface_vertices(smoothed, step, k0)
-    low_v, low_f = surface_vertices(smoothed[:, :, :k1 + 1], 1, k0)
-    high_v, high_f = surface_vertices(smoothed, step, k1)
-    return np.concatenate([low_v, high_v]), np.concatenate([low_f, high_f + len(low_v)])
-
-
 def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | None = None) -> Contacts:
     """Contact pairs of a TSDF (the detector's first stage).
 
@@ -139,31 +135,36 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
     sync_device(device)
     timings["smoothing"] = 1e3 * (time.perf_counter() - t)
 
-    # 2. marching cubes, above min_contact_z only, finer below fine_mc_height
+    # 2. marching cubes from the first layer at or above min_contact_z
     t = time.perf_counter()
-    layer = lambda z: int(np.clip(np.floor((z - grid.origin[2]) / vs - 0.5), 0, grid.shape[2] - 1))  # noqa: E731
-    verts, faces = banded_vertices(smoothed.cpu().numpy(), d.mc_step, layer(d.min_contact_z),
-                                   layer(d.fine_mc_height))
+    k0 = int(np.clip(np.ceil((d.min_contact_z - grid.origin[2]) / vs - 0.5), 0, grid.shape[2] - 1))
+    verts, faces = surface_vertices(smoothed.cpu().numpy(), d.mc_step, k0)
     u1 = torch.as_tensor(verts, device=device)
     u1 = u1[grid.origin[2] + (u1[:, 2] + 0.5) * vs >= d.min_contact_z]
     timings["marching_cubes"] = 1e3 * (time.perf_counter() - t)
 
-    # 3. normals from the TSDF gradient, and the opposite contacts along -n1
+    # 3. normals from the TSDF gradient, and the opposite contacts along -n1 (and level rays near the table)
     t = time.perf_counter()
     sample = Sampler(smoothed)
     n1, ok = _unit(sample.gradient(u1))
     u1, n1 = u1[ok], n1[ok]
+    ray = n1
+    tilt = n1[:, 2].abs()
+    low = (grid.origin[2] + (u1[:, 2] + 0.5) * vs < d.low_height) & (tilt > LEVEL_RAY_NZ[0]) & (tilt < LEVEL_RAY_NZ[1])
+    if bool(low.any()):
+        level, _ = _unit(n1[low] * n1.new_tensor([1.0, 1.0, 0.0]))
+        u1, n1, ray = torch.cat([u1, u1[low]]), torch.cat([n1, n1[low]]), torch.cat([ray, level])
     s = torch.linspace(d.ray_min, d.ray_max, d.ray_steps, device=device) / vs  # (S,) voxels along the ray
-    rays = u1[:, None, :] - n1[:, None, :] * s[None, :, None]  # (N, S, 3)
+    rays = u1[:, None, :] - ray[:, None, :] * s[None, :, None]  # (N, S, 3)
     val = sample(rays)  # (N, S)
     free = val >= 0
     first = torch.argmax(free.to(torch.uint8), dim=1)  # first free sample (0 if none)
     keep = (val[:, 0] < 0) & free.any(dim=1)
-    u1, n1, val, first = u1[keep], n1[keep], val[keep], first[keep]
+    u1, n1, ray, val, first = u1[keep], n1[keep], ray[keep], val[keep], first[keep]
     rows = torch.arange(len(first), device=device)
     v0, v1 = val[rows, first - 1], val[rows, first]  # bracket: v0 < 0 <= v1
     depth = s[first - 1] + (v0 / (v0 - v1)) * (s[first] - s[first - 1])  # voxels
-    u2 = u1 - n1 * depth[:, None]
+    u2 = u1 - ray * depth[:, None]
     n2, ok = _unit(sample.gradient(u2))
     u1, u2, n1, n2 = u1[ok], u2[ok], n1[ok], n2[ok]
     p1 = origin + (u1 + 0.5) * vs

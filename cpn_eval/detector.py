@@ -12,7 +12,7 @@ program can wrap it:
    opposite contacts;
 2. scoring (:mod:`cpn_eval.scorers`) on the TSDF as given: ``network`` time;
 3. approach selection: the best ``detect.top_fraction`` of the pairs (at least
-   ``detect.min_pairs``), ``detect.approaches`` approach vectors spread over
+   ``detect.min_pairs``, at most ``detect.max_top_pairs``), ``detect.approaches`` approach vectors spread over
    the arc that does not come from below the table, a grasp depth where the
    fingertips would touch the table (:mod:`cpn_eval.poses`), the hand's
    collision points counted in blocked and doubtful space
@@ -215,7 +215,7 @@ class GraspDetector:
             return out
 
         # the best pairs
-        k = _count(d.top_fraction, d.min_pairs, len(contacts))
+        k = min(_count(d.top_fraction, d.min_pairs, len(contacts)), max(d.max_top_pairs, d.min_pairs))
         best, top = torch.topk(scores, k)
         p1, p2 = contacts.p1[top].double(), contacts.p2[top].double()
         width = torch.linalg.norm(p2 - p1, dim=-1)  # (K,)

@@ -2,17 +2,19 @@
 
 A TSDF holds -1 where no view ever observed a voxel (DESIGN.md section 3),
 whatever the reason. The detector tells three reasons apart from each voxel's
-neighbourhood (a cube of ``2 * detect.speckle_radius + 1`` voxels a side):
+neighbourhood: the grid is cut into blocks of 2 x 2 x 2 voxels, and a voxel's
+neighbourhood is its block and the blocks within ``detect.speckle_radius``
+blocks (a cube of 6 voxels a side for radius 1):
 
 - **speckle**: unknown, but at most ``detect.speckle_unknown`` of the
   neighbourhood is unknown and at least ``detect.speckle_free`` of its
   observed part is free. Missing depth pixels leave such holes in seen free
   space; nothing solid fits in them unseen (a solid body shows its surface
   band). Speckle is free space: the collision check ignores it and contact
-  sampling reads it as the mean of its observed free neighbours, so it makes
-  no false surfaces.
+  sampling reads it as free (+1), so it makes no false surfaces.
 - **doubtful**: unknown, not speckle, and no observed-occupied voxel (observed,
-  TSDF < 0) within ``detect.doubt_distance``: space that no camera saw, far
+  TSDF < 0) in the blocks within ``detect.doubt_distance`` (rounded down to
+  whole blocks, at least one): space that no camera saw, far
   from every seen surface (out of view, or the core of a big body, which a
   hand reaches only through the body's observed surface band). The detector
   ranks poses by these points instead of rejecting them.
@@ -30,14 +32,18 @@ import torch
 
 # A stored TSDF value this close to -1 counts as never observed (float16 files round -0.9998 to -1).
 UNKNOWN_TOLERANCE = 1e-3
+# Neighbourhoods are counted on blocks of BLOCK^3 voxels (8 times fewer cells to sum over).
+BLOCK = 2
+# Free counts are packed above unknown counts in one box sum; exact while a neighbourhood has < 1024 voxels.
+_PACK = 1024.0
 
 
 class UnknownSpace(NamedTuple):
     """The classes of a TSDF's voxels, (nx, ny, nz) tensors on the TSDF's device.
 
     unknown, speckle, doubtful: bool masks (speckle and doubtful are subsets of
-    unknown); cleaned: float32 TSDF with every speckle voxel replaced by the
-    mean of its observed free neighbours (the source of contact sampling).
+    unknown); cleaned: float32 TSDF with every speckle voxel set to +1 (free),
+    the source of contact sampling.
     """
 
     unknown: torch.Tensor
@@ -49,21 +55,17 @@ class UnknownSpace(NamedTuple):
 def box_sum(x: torch.Tensor, r: int) -> torch.Tensor:
     """Sum of a (nx, ny, nz) tensor over the cube of side 2r + 1 around every voxel (zero outside the grid).
 
-    Three running sums (one per axis), so the cost does not grow with r. Returns float32 (nx, ny, nz).
+    Separable: along each axis, the tensor plus its copies shifted by 1 .. r either way (r is small here;
+    torch's CPU cumsum is far slower than 2r shifted adds). Returns float32 (nx, ny, nz).
     """
     out = x.to(torch.float32)
-    if r <= 0:
-        return out.clone()
     for axis in range(3):
         n = out.shape[axis]
-        c = torch.cumsum(out, dim=axis)
-        pad_shape = list(c.shape)
-        pad_shape[axis] = 1
-        c = torch.cat([torch.zeros(pad_shape, dtype=c.dtype, device=c.device), c], dim=axis)  # c[i] = sum x[:i]
-        idx = torch.arange(n, device=x.device)
-        hi = (idx + r + 1).clamp(max=n)
-        lo = (idx - r).clamp(min=0)
-        out = (c.index_select(axis, hi) - c.index_select(axis, lo)).to(torch.float32)
+        acc = out.clone()
+        for k in range(1, min(r, n - 1) + 1):
+            acc.narrow(axis, k, n - k).add_(out.narrow(axis, 0, n - k))
+            acc.narrow(axis, 0, n - k).add_(out.narrow(axis, k, n - k))
+        out = acc
     return out
 
 
@@ -77,14 +79,38 @@ def classify_unknown(tsdf: torch.Tensor, d, voxel_size: float, weights: torch.Te
     free = ~unknown & (tsdf >= 0)
     occupied = ~unknown & (tsdf < 0)
     r = int(d.speckle_radius)
-    ones = torch.ones_like(tsdf)
-    n = box_sum(ones, r)  # voxels of the neighbourhood inside the grid
-    n_unknown = box_sum(unknown, r)
-    n_free = box_sum(free, r)
+    counts = box_sum(_blocks(unknown.to(torch.float32) + _PACK * free), r)  # both counts in one sum, exact
+    n_free = torch.floor(counts / _PACK)
+    n_unknown = counts - _PACK * n_free
+    n = box_sum(_block_sizes(tsdf.shape, tsdf.device), r)  # voxels of each neighbourhood inside the grid
     n_observed = (n - n_unknown).clamp(min=1.0)
-    speckle = unknown & (n_unknown <= d.speckle_unknown * n) & (n_free >= d.speckle_free * n_observed) & (n_free > 0)
-    near_surface = box_sum(occupied, max(1, int(round(d.doubt_distance / voxel_size)))) > 0
-    doubtful = unknown & ~speckle & ~near_surface
-    fill = box_sum(torch.where(free, tsdf, torch.zeros_like(tsdf)), r) / n_free.clamp(min=1.0)
-    cleaned = torch.where(speckle, fill, tsdf)
+    sparse = (n_unknown <= d.speckle_unknown * n) & (n_free >= d.speckle_free * n_observed) & (n_free > 0)
+    near = box_sum(_blocks(occupied.to(torch.float32)), max(1, int(d.doubt_distance / (BLOCK * voxel_size)))) > 0
+    speckle = unknown & _unblock(sparse, tsdf.shape)
+    doubtful = unknown & ~speckle & ~_unblock(near, tsdf.shape)
+    cleaned = torch.where(speckle, torch.ones_like(tsdf), tsdf)
     return UnknownSpace(unknown, speckle, doubtful, cleaned)
+
+
+def _blocks(x: torch.Tensor) -> torch.Tensor:
+    """(nx, ny, nz) float32 -> sums over BLOCK^3 blocks (the grid padded with zeros to whole blocks)."""
+    if any(n % BLOCK for n in x.shape):
+        padded = x.new_zeros([-(-n // BLOCK) * BLOCK for n in x.shape])
+        padded[:x.shape[0], :x.shape[1], :x.shape[2]] = x
+        x = padded
+    a, b, c = (n // BLOCK for n in x.shape)
+    return x.reshape(a, BLOCK, b, BLOCK, c, BLOCK).sum(dim=(1, 3, 5))
+
+
+def _block_sizes(shape, device) -> torch.Tensor:
+    """(a, b, c) float32: voxels of the grid in each block (BLOCK^3, fewer in the last blocks of an odd side)."""
+    sizes = [(torch.arange(-(-n // BLOCK), device=device) * BLOCK).neg().add(n).clamp(max=BLOCK).float()
+             for n in shape]
+    return sizes[0][:, None, None] * sizes[1][None, :, None] * sizes[2][None, None, :]
+
+
+def _unblock(x: torch.Tensor, shape) -> torch.Tensor:
+    """Block values back to every voxel of the block: (a, b, c) -> ``shape``."""
+    a, b, c = x.shape
+    full = x[:, None, :, None, :, None].expand(a, BLOCK, b, BLOCK, c, BLOCK).reshape(a * BLOCK, b * BLOCK, c * BLOCK)
+    return full[:shape[0], :shape[1], :shape[2]]

@@ -36,6 +36,24 @@ def cylinder_sd(points: np.ndarray, centre, radius: float, height: float) -> np.
     return np.minimum(d.max(axis=-1), 0.0) + np.linalg.norm(np.maximum(d, 0.0), axis=-1)
 
 
+def lying_cylinder_sd(points: np.ndarray, centre, radius: float, length: float, yaw: float = 0.0) -> np.ndarray:
+    """Cylinder lying down: axis horizontal, turned by yaw from x; full ``length``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    p = points - np.asarray(centre)
+    along = p[..., 0] * c + p[..., 1] * s
+    across = np.stack([-p[..., 0] * s + p[..., 1] * c, p[..., 2]], axis=-1)
+    d = np.stack([np.linalg.norm(across, axis=-1) - radius, np.abs(along) - length / 2], axis=-1)
+    return np.minimum(d.max(axis=-1), 0.0) + np.linalg.norm(np.maximum(d, 0.0), axis=-1)
+
+
+def ring_sd(points: np.ndarray, centre, outer: float, inner: float, height: float) -> np.ndarray:
+    """Upright ring (a roll of tape lying flat): radii ``outer`` > ``inner``, full ``height``."""
+    p = points - np.asarray(centre)
+    r = np.linalg.norm(p[..., :2], axis=-1)
+    d = np.stack([np.abs(r - 0.5 * (outer + inner)) - 0.5 * (outer - inner), np.abs(p[..., 2]) - height / 2], axis=-1)
+    return np.minimum(d.max(axis=-1), 0.0) + np.linalg.norm(np.maximum(d, 0.0), axis=-1)
+
+
 class Shape:
     """A signed-distance function with a bounding sphere (centre, bound), so it is only evaluated near itself."""
 
@@ -58,6 +76,16 @@ def sphere(centre, radius: float) -> Shape:
 def cylinder(centre, radius: float, height: float) -> Shape:
     return Shape(lambda p: cylinder_sd(p, centre, radius, height), centre, float(np.hypot(radius, height / 2)),
                  "cylinder", radius=radius, height=height)
+
+
+def lying_cylinder(centre, radius: float, length: float, yaw: float = 0.0) -> Shape:
+    return Shape(lambda p: lying_cylinder_sd(p, centre, radius, length, yaw), centre,
+                 float(np.hypot(radius, length / 2)), "lying_cylinder", radius=radius, length=length, yaw=yaw)
+
+
+def ring(centre, outer: float, inner: float, height: float) -> Shape:
+    return Shape(lambda p: ring_sd(p, centre, outer, inner, height), centre, float(np.hypot(outer, height / 2)),
+                 "ring", outer=outer, inner=inner, height=height)
 
 
 def grid_for(shape=(128, 128, 96), voxel_size=0.003, origin=(0.0, 0.0, -0.012)) -> Grid:

@@ -3,7 +3,7 @@ import numpy as np
 import torch
 
 from cpn_data.gripper import collision_points, hand_boxes
-from cpn_eval.collision import HandPoints, OccupancyLookup, count_occupied
+from cpn_eval.collision import HandPoints, Obstacles, OccupancyLookup, count_hand_points, count_occupied
 from tests.eval.synthetic import cube_on_table, grid_for, tsdf_volume
 
 GRID = grid_for((64, 64, 48))
@@ -57,3 +57,46 @@ def test_palm_skipped_above_the_limit():
     assert 0 < part <= full
     palm = hand_boxes(0.02)[0]
     assert palm[1, 2] < 0  # the palm sits behind the TCP
+
+
+def _box(centre, half, yaw=0.0, pitch=0.0):
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = Rz @ Ry, centre
+    return T, np.asarray(half, float)
+
+
+def test_obstacle_points_inside_a_turned_box():
+    obs = Obstacles([_box((0.1, 0.1, 0.05), (0.05, 0.01, 0.02), yaw=np.pi / 2)])  # long along world y
+    pts = torch.tensor([[[0.1, 0.1, 0.05], [0.1, 0.14, 0.05], [0.115, 0.1, 0.05], [0.1, 0.16, 0.05]]])
+    assert obs.count(pts).tolist() == [2]
+
+
+def test_separating_axis_test_agrees_with_dense_points():
+    rng = np.random.default_rng(1)
+    obs = Obstacles([_box((0.0, 0.0, 0.0), (0.1, 0.005, 0.05), yaw=0.4, pitch=0.3)])
+    half = torch.tensor([0.01, 0.03, 0.02])
+    R = torch.as_tensor(np.stack([np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(300)]), dtype=torch.float32)
+    R[torch.det(R) < 0, :, 0] *= -1
+    centre = torch.as_tensor(rng.uniform(-0.06, 0.06, size=(300, 3)), dtype=torch.float32)
+    hit = obs.overlap(R, centre, half)
+    grid = torch.stack(torch.meshgrid(*[torch.linspace(-1, 1, 9)] * 3, indexing="ij"), -1).reshape(-1, 3) * half
+    inside = obs.count(centre[:, None] + grid @ R.transpose(1, 2)) > 0
+    assert (hit | ~inside).all()  # every box with a point inside overlaps
+    assert 20 < int(hit.sum()) < 280 and int((hit & ~inside).sum()) < 0.3 * int(hit.sum())
+
+
+def test_obstacles_block_hand_points():
+    table = tsdf_volume([], GRID)
+    T = _pose((0.096, 0.096, 0.05))
+    wall = _box((0.096 + 0.06, 0.096, 0.05), (0.1, 0.005, 0.05), yaw=np.pi / 2)  # plane x = 0.156, across y
+    free = OccupancyLookup(table.tensor(), table.grid)
+    walled = OccupancyLookup(table.tensor(), table.grid, obstacles=Obstacles([wall]))
+    hand = HandPoints(0.005)
+    assert count_hand_points(free, hand, T, torch.tensor([0.06]))[0].item() == 0
+    assert count_hand_points(walled, hand, T, torch.tensor([0.06]))[0].item() == 0  # closing along y: clear
+    turned = _pose((0.096, 0.096, 0.05), closing=(1.0, 0.0, 0.0))  # fingers along x: one reaches x = 0.16
+    assert count_hand_points(walled, hand, turned, torch.tensor([0.06]))[0].item() > 5
+    assert count_hand_points(walled, hand, turned, torch.tensor([0.06]), limit=0)[0].item() > 0

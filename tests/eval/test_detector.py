@@ -12,11 +12,11 @@ import torch
 from cpn_data.config import Config
 from cpn_data.geometry import quat_to_matrix
 from cpn_data.gripper import MAX_WIDTH, hand_boxes
-from cpn_eval.collision import HandPoints
+from cpn_eval.collision import HandPoints, Obstacles
 from cpn_eval.detector import PHASES, Grasp, GraspDetector
 from cpn_eval.nms import rotation_distance
 from cpn_eval.scorers import AntipodalScorer, RandomScorer, make_scorer
-from tests.eval.synthetic import cube_on_table, grid_for, random_scene
+from tests.eval.synthetic import box, cube_on_table, grid_for, lying_cylinder, random_scene, ring, tsdf_volume
 
 GRID = grid_for((64, 64, 48))
 CFG = Config()
@@ -70,7 +70,8 @@ def clutter(clutter_shapes):
 def test_best_grasps_hold_against_the_true_geometry(clutter_shapes):
     vol, shapes = clutter_shapes
     true_sd = lambda p: np.minimum.reduce([p[..., 2]] + [s(p) for s in shapes])  # noqa: E731
-    broad = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, top_fraction=1.0, min_poses=300))
+    broad = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, top_fraction=1.0, max_top_pairs=10 ** 6,
+                                                                min_poses=300))
     grasps = GraspDetector(AntipodalScorer(), CFG).detect(vol).grasps[:1] + \
         GraspDetector(AntipodalScorer(), broad).detect(vol).grasps
     assert len(grasps) >= 6
@@ -84,7 +85,8 @@ def test_best_grasps_hold_against_the_true_geometry(clutter_shapes):
 
 
 def test_returned_grasps_are_not_duplicates(clutter):
-    cfg = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, top_fraction=1.0, min_poses=300))
+    cfg = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, top_fraction=1.0, max_top_pairs=10 ** 6,
+                                                                min_poses=300))
     grasps = GraspDetector(RandomScorer(0), cfg).detect(clutter).grasps
     assert len(grasps) > 3
     pos = np.array([g.position for g in grasps])
@@ -155,3 +157,82 @@ def test_torch_input_gives_the_same_grasps():
     a = GraspDetector(AntipodalScorer(), CFG).detect(vol).grasps
     b = GraspDetector(AntipodalScorer(), CFG).detect(as_torch).grasps
     assert [g.to_dict() for g in a] == [g.to_dict() for g in b]
+
+
+LOW_OBJECTS = {
+    "box 14 mm": box((0.096, 0.096, 0.007), (0.05, 0.03, 0.014), yaw=0.3),
+    "cylinder 12 mm lying": lying_cylinder((0.096, 0.096, 0.006), 0.006, 0.12, yaw=0.4),
+    "tape ring 25 mm": ring((0.096, 0.096, 0.0125), 0.035, 0.022, 0.025),
+}
+
+
+@pytest.mark.parametrize("name", list(LOW_OBJECTS))
+@pytest.mark.parametrize("view", ["all", "top"])
+def test_low_objects_are_grasped_with_the_fingertips_clear_of_the_table(name, view):
+    shape = LOW_OBJECTS[name]
+    vol = tsdf_volume([shape], GRID, view=view)
+    det = GraspDetector(AntipodalScorer(), CFG)
+    grasps = det.detect(vol).grasps
+    assert grasps, f"no grasp on the {name}"
+    max_depth = det._hand(torch.device("cpu"))[1].max_depth
+    for g in grasps:
+        contacts = g.contact_points
+        assert np.abs(shape(contacts)).max() < 0.003  # on the object
+        assert _hand_min_z(g, CFG.detect.width_margin) > 0.0  # fingertips (and all the hand) above the table
+        local = (contacts - g.position) @ g.pose[:3, :3]  # TCP frame
+        np.testing.assert_allclose(local[:, [0]], 0.0, atol=1e-6)  # on a line parallel to the closing axis ...
+        np.testing.assert_allclose(local[:, 2], local[0, 2], atol=1e-6)
+        assert -1e-6 <= local[0, 2] <= max_depth + 1e-6  # ... at the grasp depth, within the pads
+        np.testing.assert_allclose(abs(local[1, 1] - local[0, 1]), g.width, rtol=1e-6)
+    assert any((g.contact_points.mean(axis=0) - g.position) @ g.approach > 0.001 for g in grasps[:3]) or \
+        name == "tape ring 25 mm"  # the lowest ones need a grasp depth
+
+
+def _best_match(grasp, grasps):
+    """(distance m, angle deg) of the grasp in ``grasps`` nearest to ``grasp`` in pose."""
+    rot = np.array([g.pose[:3, :3] for g in grasps])
+    angle = np.degrees(rotation_distance(grasp.pose[None, :3, :3], rot)[0])
+    dist = np.linalg.norm(np.array([g.position for g in grasps]) - grasp.position, axis=-1)
+    i = int(np.argmin(dist + 0.01 * angle / 15.0))
+    return dist[i], angle[i]
+
+
+def test_speckle_in_free_space_keeps_the_clean_grasps(clutter):
+    clean = GraspDetector(AntipodalScorer(), CFG).detect(clutter)
+    rng = np.random.default_rng(5)
+    tsdf = clutter.tsdf.copy()
+    free = np.flatnonzero(tsdf > 0)
+    tsdf.flat[rng.choice(free, int(0.03 * len(free)), replace=False)] = -1.0
+    noisy_vol = type(clutter)(tsdf, clutter.grid, clutter.truncation)
+    noisy = GraspDetector(AntipodalScorer(), CFG).detect(noisy_vol)
+    assert noisy.counts["speckle"] > 0.9 * 0.03 * len(free)
+    assert noisy.grasps and abs(noisy.counts["pairs"] - clean.counts["pairs"]) < 0.1 * clean.counts["pairs"]
+    dist, angle = _best_match(clean.grasps[0], noisy.grasps)
+    assert dist < 0.01 and angle < 15.0
+    found = [_best_match(g, noisy.grasps) for g in clean.grasps]
+    assert np.mean([d < 0.01 and a < 15.0 for d, a in found]) > 0.5
+    # every unknown voxel occupied (the old rule: no speckle, nothing far enough to be doubtful): few poses left
+    strict = GraspDetector(AntipodalScorer(), dataclasses.replace(CFG, detect=dataclasses.replace(
+        CFG.detect, speckle_unknown=0.0, doubt_distance=1.0)))
+    assert strict.detect(noisy_vol).counts["free_poses"] < 0.2 * noisy.counts["free_poses"]
+
+
+def test_a_tray_wall_blocks_approaches_through_it():
+    from cpn_data.simulation import Tray
+
+    vol = cube_on_table(0.04, GRID, (0.03, 0.096), yaw=0.0)  # 1 cm from the tray's -x wall
+    walls = Tray((0.096, 0.096), 0.192, 0.1, 70.0, 0.01).walls()
+    obstacles = Obstacles(walls)
+    hand = HandPoints(CFG.detect.collision_spacing)
+    broad = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, min_poses=400))
+
+    def in_walls(g):
+        pts = hand.at_opening(min(g.width + CFG.detect.width_margin, MAX_WIDTH)) @ g.pose[:3, :3].T + g.position
+        return int(obstacles.count(torch.as_tensor(pts[None], dtype=torch.float32))[0])
+
+    blind = GraspDetector(AntipodalScorer(), broad).detect(vol).grasps
+    seen = GraspDetector(AntipodalScorer(), broad).detect(vol, obstacles=walls).grasps
+    assert any(in_walls(g) > 0 for g in blind)  # the walls lie outside the grid: blind, the hand goes through
+    assert seen and all(in_walls(g) == 0 for g in seen)
+    # closing across x (towards the wall) needs a finger between cube and wall: gone; along y stays
+    assert any(abs(g.pose[0, 1]) > 0.9 for g in blind) and all(abs(g.pose[0, 1]) < 0.9 for g in seen)

@@ -119,13 +119,14 @@ def detect_cmd(
     config: ConfigOpt = None,
     device: Annotated[Optional[str], typer.Option("--device", help="cpu | cuda (default: cuda if present).")] = None,
     seed: SeedOpt = 0,
+    tray: Annotated[bool, typer.Option("--tray/--no-tray", help="Keep the hand out of the scene's tray walls.")] = True,
 ):
     """Detect grasps on one TSDF of a scene file and write them as grasps JSON."""
     from cpn_eval.detect import detect_file
 
     try:
         summary = detect_file(_config(config), scene, out, volume=volume, scorer=scorer, checkpoint=checkpoint,
-                              png=png, device=device, seed=seed)
+                              png=png, device=device, seed=seed, tray=tray)
     except (CpnError, OSError) as exc:
         _fail(exc)
     _print_summary(summary)

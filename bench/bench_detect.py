@@ -148,15 +148,29 @@ def recall(folder: Path, profile: str, checkpoint: Path, device: str) -> dict:
     det = GraspDetector(CpnScorer(checkpoint, device), cfg, device)
     walls = scene_tray(cfg).walls()
     kwargs = {"obstacles": walls} if "obstacles" in inspect.signature(det.detect).parameters else {}
-    calls = {}
+    from cpn_data.gripper import MAX_WIDTH
+    from cpn_eval.collision import HandPoints, OccupancyLookup, count_occupied
+
+    hand = HandPoints(cfg.detect.collision_spacing)
+    tray = tray_counter(walls)
+    calls, clear = {}, {}
     for k, path in enumerate(sorted(Path(folder).glob("*.h5"))):
         sc = read_scene(path)
+        clean = Volume.from_arrays(sc.tsdf_clean, sc.origin, sc.voxel_size, sc.truncation)
+        lookup = OccupancyLookup(clean.tensor(), clean.grid)
         for n, tsdf in sorted(sc.tsdf.items()):
             vol = Volume.from_arrays(tsdf, sc.origin, sc.voxel_size, sc.truncation)
             if k == 0 and not calls:
                 det.detect(vol, **kwargs)  # warm-up
             res = det.detect(vol, **kwargs)
             calls.setdefault((int(sc.num_objects), n), []).append(res)
+            if res.grasps:
+                g = res.grasps[0]
+                T = torch.as_tensor(g.pose[None], dtype=torch.float32)
+                opening = torch.tensor([min(g.width + cfg.detect.width_margin, MAX_WIDTH)])
+                pts = hand.at_opening(float(opening[0])) @ g.pose[:3, :3].T + g.position
+                hit = int(count_occupied(lookup, hand, T, opening)[0]) + tray(pts)
+                clear.setdefault((int(sc.num_objects), n), []).append(hit == 0)
     rows = {}
     for (objects, views), res in sorted(calls.items()):
         rows[f"{objects}/{views}"] = {
@@ -166,17 +180,29 @@ def recall(folder: Path, profile: str, checkpoint: Path, device: str) -> dict:
             "free_poses_median": float(np.median([r.counts["free_poses"] for r in res])),
             "grasps_mean": float(np.mean([len(r.grasps) for r in res])),
             "planning_ms_median": float(np.median([r.timings_ms["total"] for r in res])),
+            "best_clear_on_clean": float(np.mean(clear.get((objects, views), [np.nan]))),
         }
     return rows
 
 
+def tray_counter(walls):
+    """(P, 3) world points -> how many lie inside the tray walls."""
+    def count(points):
+        n = 0
+        for T, half in walls:
+            local = (points - T[:3, 3]) @ T[:3, :3]
+            n += int(np.all(np.abs(local) <= half, axis=-1).sum())
+        return n
+    return count
+
+
 def recall_markdown(rows: dict) -> str:
     lines = ["| objects | views | volumes | no grasp | pairs (median) | free poses (median) | grasps (mean) "
-             "| planning ms (median) |", "|---|---|---|---|---|---|---|---|"]
+             "| planning ms (median) | best clear on clean |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows.values():
         lines.append(f"| {r['objects']} | {r['views']} | {r['volumes']} | {100 * r['no_grasp']:.0f} % | "
                      f"{r['pairs_median']:.0f} | {r['free_poses_median']:.0f} | {r['grasps_mean']:.1f} | "
-                     f"{r['planning_ms_median']:.0f} |")
+                     f"{r['planning_ms_median']:.0f} | {100 * r['best_clear_on_clean']:.0f} % |")
     return "\n".join(lines)
 
 

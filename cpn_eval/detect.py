@@ -57,8 +57,22 @@ def _write_json(path: Path, data: dict) -> None:
             tmp.unlink()
 
 
+def scene_walls(cfg, shape, grid: dict) -> list:
+    """The tray of ``cfg.scene`` (size, depth, wall angle) centred on a scene's grid, as obstacle boxes.
+
+    shape: the TSDF's (nx, ny, nz); grid: origin and voxel_size as
+    :func:`cpn_data.store.read_scene_volume` gives them. Returns
+    :meth:`cpn_data.simulation.Tray.walls` (imports the simulator).
+    """
+    from cpn_data.scenes import scene_tray
+
+    tsdf = dataclasses.replace(cfg.tsdf, origin=[float(v) for v in grid["origin"]], shape=[int(n) for n in shape],
+                               voxel_size=float(grid["voxel_size"]))
+    return scene_tray(dataclasses.replace(cfg, tsdf=tsdf)).walls()
+
+
 def detect_file(cfg, scene_path, out_json, volume: str | None = None, scorer: str = "cpn", checkpoint=None,
-                png=None, device: str | None = None, seed: int = 0) -> dict:
+                png=None, device: str | None = None, seed: int = 0, tray: bool = True) -> dict:
     """Detect grasps on one volume of a scene file.
 
     cfg: :class:`cpn_data.config.Config`; scene_path: ``scenes/<scene>.h5``;
@@ -67,7 +81,8 @@ def detect_file(cfg, scene_path, out_json, volume: str | None = None, scorer: st
     (default: the most views); scorer: cpn | antipodal | random; checkpoint:
     for cpn (default ``assets/cpn.pt``); png: optional picture of the best
     grasps; device: cpu | cuda (default cuda where available); seed: for the
-    random scorer. Returns a summary dict.
+    random scorer; tray: the hand must stay out of the scene's tray walls
+    (:func:`scene_walls`). Returns a summary dict.
     """
     scene_path, out_json = Path(scene_path), Path(out_json)
     name, key = resolve_volume(scene_path, volume)
@@ -79,14 +94,14 @@ def detect_file(cfg, scene_path, out_json, volume: str | None = None, scorer: st
             raise ConfigError(f"scorer 'cpn' needs --checkpoint PT (no default {DEFAULT_CHECKPOINT.name} in assets/)")
         checkpoint = DEFAULT_CHECKPOINT
     detector = GraspDetector(make_scorer(scorer, checkpoint, device, seed), cfg, device)
-    result = detector.detect(vol)
+    result = detector.detect(vol, obstacles=scene_walls(cfg, tsdf.shape, grid) if tray else None)
     timing = {k: round(v, 3) for k, v in result.timings_ms.items()}
     _write_json(out_json, {
         "grasps": [g.to_dict() for g in result.grasps],
         "timing_ms": timing,
         "scene": str(scene_path), "volume": name, "scorer": scorer,
         "checkpoint": None if checkpoint is None else str(checkpoint), "device": device,
-        "num_pairs": len(result.contacts),
+        "num_pairs": len(result.contacts), "obstacles": "tray" if tray else None,
         "config": {"detect": dataclasses.asdict(cfg.detect),
                    "smoothing": {"kernel": cfg.tsdf.smooth_kernel, "sigma2": cfg.tsdf.smooth_sigma2}},
     })

@@ -114,3 +114,46 @@ def test_bad_detect_settings_name_the_key(key, value, message):
 def test_out_path_that_is_a_folder_gives_one_line(scene, tmp_path):
     res = runner.invoke(app, ["detect", str(scene), "--out", str(tmp_path), "--scorer", "random"])
     assert res.exit_code == 2 and "error:" in res.output and "Traceback" not in res.output
+
+
+def test_the_scene_tray_keeps_the_hand_out_of_its_walls(tmp_path):
+    from cpn_data.gripper import MAX_WIDTH
+    from cpn_eval.collision import HandPoints, Obstacles
+    from cpn_eval.detect import scene_walls
+    from cpn_eval.detector import Grasp
+
+    vol = cube_on_table(0.04, GRID, (0.03, 0.096))  # 1 cm from the tray's -x wall
+    path = tmp_path / "edge.h5"
+    write_scene(path, SceneData(
+        voxel_size=GRID.voxel_size, origin=np.asarray(GRID.origin), truncation=vol.truncation, seed=0,
+        num_objects=1, tsdf={4: vol.tsdf}, tsdf_clean=vol.tsdf, names=["cube"],
+        poses=np.eye(4, dtype=np.float32)[None], scales=np.ones(1, np.float32),
+        pos=np.zeros((0, 2, 3), np.float32), neg=np.zeros((0, 2, 3), np.float32),
+        intrinsics=np.eye(3, dtype=np.float32), extrinsics=np.tile(np.eye(4, dtype=np.float32), (4, 1, 1))))
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, scene=dataclasses.replace(cfg.scene, tray_size=0.192),
+                              detect=dataclasses.replace(cfg.detect, min_poses=400))
+    walls = scene_walls(cfg, vol.tsdf.shape, {"origin": GRID.origin, "voxel_size": GRID.voxel_size})
+    np.testing.assert_allclose(walls[0][0][:2, 3], [0.096, -0.0229], atol=1e-4)  # the -y wall, outside the grid
+    obstacles, hand = Obstacles(walls), HandPoints(cfg.detect.collision_spacing)
+
+    def in_walls(d):
+        g = Grasp.from_dict(d)
+        pts = hand.at_opening(min(g.width + cfg.detect.width_margin, MAX_WIDTH)) @ g.pose[:3, :3].T + g.position
+        return int(obstacles.count(torch.as_tensor(pts[None], dtype=torch.float32))[0])
+
+    out = tmp_path / "g.json"
+    detect_file(cfg, path, out, scorer="antipodal", device="cpu")
+    data = json.loads(out.read_text())
+    assert data["obstacles"] == "tray" and data["grasps"] and all(in_walls(g) == 0 for g in data["grasps"])
+    detect_file(cfg, path, out, scorer="antipodal", device="cpu", tray=False)
+    data = json.loads(out.read_text())
+    assert data["obstacles"] is None and any(in_walls(g) > 0 for g in data["grasps"])
+
+
+def test_command_without_the_tray(scene, tmp_path):
+    out = tmp_path / "g.json"
+    res = runner.invoke(app, ["detect", str(scene), "--out", str(out), "--scorer", "antipodal", "--device", "cpu",
+                              "--no-tray"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(out.read_text())["obstacles"] is None

@@ -3,9 +3,10 @@
 The points are :func:`cpn_data.gripper.collision_points` (the surfaces of the
 hand's collision boxes). A point is **blocked** when it falls in a voxel with
 TSDF < 0 (observed inside, or never observed and occluded: see
-:mod:`cpn_eval.unknown`), lies below the table top, or lies inside a known
-static obstacle (oriented boxes, such as the tray's walls, given with the
-volume, inside the grid or not). A point in a never-observed voxel that
+:mod:`cpn_eval.unknown`), lies below the table top, or belongs to a hand part
+(palm, finger) whose box overlaps a known static obstacle (oriented boxes, such
+as the tray's walls, given with the volume, inside the grid or not; a
+separating-axis test). A point in a never-observed voxel that
 :mod:`cpn_eval.unknown` calls speckle is free; one in a doubtful voxel is
 counted apart (**doubtful**). Other points outside the grid but above the
 table count as free (the grid is the workspace; nothing is known there).
@@ -91,9 +92,9 @@ class OccupancyLookup:
         occ = (z < TABLE_Z).expand(n[0] + 2, n[1] + 2, n[2] + 2).to(torch.int32) * _BLOCKED  # pad: below the table
         inner = (tsdf < 0).to(torch.int32) * _BLOCKED
         if speckle is not None:
-            inner[speckle] = 0
+            inner = torch.where(speckle, 0, inner)
         if doubtful is not None:
-            inner[doubtful] = _DOUBTFUL
+            inner = torch.where(doubtful, _DOUBTFUL, inner)
         occ[1:-1, 1:-1, 1:-1] = inner
         self._occ = occ.reshape(-1)
         self.obstacles = obstacles
@@ -215,18 +216,14 @@ def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: to
 
 def _obstacle_points(obstacles: Obstacles, hand: HandPoints, T: torch.Tensor, opening: torch.Tensor,
                      rows: torch.Tensor) -> torch.Tensor:
-    """(M,) hand points inside obstacles; only the poses in ``rows`` whose part boxes overlap one are counted."""
+    """(M,) hand points blocked by obstacles: every point of a hand part whose box overlaps one (only the poses
+    in ``rows`` are tested). Exact for the box hand model; a known obstacle is no noise to tolerate."""
     out = torch.zeros(len(T), dtype=torch.int64, device=T.device)
     Rw, tw = T[rows, :3, :3], T[rows, :3, 3]
     shift = ((opening[rows] - MAX_WIDTH) / 2.0)[:, None] * Rw[:, :, 1]
     for points, offset in ((hand.palm, torch.zeros_like(shift)), (hand.left, shift), (hand.right, -shift)):
         centre, half = _part_box(points)
-        near = obstacles.overlap(Rw, tw + offset + (Rw @ centre), half)
-        if near.any():
-            r = near.nonzero()[:, 0]
-            world = torch.baddbmm((tw[r] + offset[r])[:, None, :], points.expand(len(r), -1, -1),
-                                  Rw[r].transpose(1, 2))
-            out[rows[r]] += obstacles.count(world)
+        out[rows] += obstacles.overlap(Rw, tw + offset + (Rw @ centre), half).to(torch.int64) * len(points)
     return out
 
 

@@ -18,8 +18,8 @@ blocks (a cube of 6 voxels a side for radius 1):
   from every seen surface (out of view, or the core of a big body, which a
   hand reaches only through the body's observed surface band). The detector
   ranks poses by these points instead of rejecting them.
-- **occluded**: every other unknown voxel (behind or inside seen surfaces):
-  occupied, as before.
+- **occluded**: every other unknown voxel (behind or inside seen surfaces,
+  near them): occupied.
 
 Where the fusion weights are known (:attr:`cpn_eval.volume.Volume.weights`),
 unknown means weight 0; otherwise TSDF <= -1 + ``UNKNOWN_TOLERANCE``.
@@ -76,19 +76,27 @@ def classify_unknown(tsdf: torch.Tensor, d, voxel_size: float, weights: torch.Te
     voxel_size: metres; weights: optional (nx, ny, nz) fusion weights on the same device.
     """
     unknown = (weights <= 0) if weights is not None else (tsdf <= -1.0 + UNKNOWN_TOLERANCE)
-    free = ~unknown & (tsdf >= 0)
-    occupied = ~unknown & (tsdf < 0)
+    negative = tsdf < 0  # observed inside, or unknown (-1)
+    if weights is not None:
+        negative = negative | unknown
+    # per block: unknown, free and observed-occupied voxels, packed in one float (each count <= BLOCK^3 < 16)
+    packed = _blocks(unknown.to(torch.float32) + 16.0 * ~negative + 256.0 * negative)
+    neg = torch.floor(packed / 256.0)
+    free = torch.floor((packed - 256.0 * neg) / 16.0)
+    unk = packed - 256.0 * neg - 16.0 * free
+    occupied = neg - unk
     r = int(d.speckle_radius)
-    counts = box_sum(_blocks(unknown.to(torch.float32) + _PACK * free), r)  # both counts in one sum, exact
+    counts = box_sum(unk + _PACK * free, r)  # both counts in one sum, exact
     n_free = torch.floor(counts / _PACK)
     n_unknown = counts - _PACK * n_free
     n = box_sum(_block_sizes(tsdf.shape, tsdf.device), r)  # voxels of each neighbourhood inside the grid
     n_observed = (n - n_unknown).clamp(min=1.0)
     sparse = (n_unknown <= d.speckle_unknown * n) & (n_free >= d.speckle_free * n_observed) & (n_free > 0)
-    near = box_sum(_blocks(occupied.to(torch.float32)), max(1, int(d.doubt_distance / (BLOCK * voxel_size)))) > 0
-    speckle = unknown & _unblock(sparse, tsdf.shape)
-    doubtful = unknown & ~speckle & ~_unblock(near, tsdf.shape)
-    cleaned = torch.where(speckle, torch.ones_like(tsdf), tsdf)
+    near = box_sum(occupied, max(1, int(d.doubt_distance / (BLOCK * voxel_size)))) > 0
+    kind = _unblock(torch.where(sparse, 1, torch.where(near, 0, 2)).to(torch.uint8), tsdf.shape)  # per voxel
+    speckle = unknown & (kind == 1)
+    doubtful = unknown & (kind == 2)
+    cleaned = torch.where(speckle, 1.0, tsdf)
     return UnknownSpace(unknown, speckle, doubtful, cleaned)
 
 

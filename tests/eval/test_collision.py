@@ -98,5 +98,5 @@ def test_obstacles_block_hand_points():
     assert count_hand_points(free, hand, T, torch.tensor([0.06]))[0].item() == 0
     assert count_hand_points(walled, hand, T, torch.tensor([0.06]))[0].item() == 0  # closing along y: clear
     turned = _pose((0.096, 0.096, 0.05), closing=(1.0, 0.0, 0.0))  # fingers along x: one reaches x = 0.16
-    assert count_hand_points(walled, hand, turned, torch.tensor([0.06]))[0].item() > 5
+    assert count_hand_points(walled, hand, turned, torch.tensor([0.06]))[0].item() == len(hand.palm) + len(hand.left)
     assert count_hand_points(walled, hand, turned, torch.tensor([0.06]), limit=0)[0].item() > 0

@@ -211,7 +211,7 @@ def test_speckle_in_free_space_keeps_the_clean_grasps(clutter):
     assert dist < 0.01 and angle < 15.0
     found = [_best_match(g, noisy.grasps) for g in clean.grasps]
     assert np.mean([d < 0.01 and a < 15.0 for d, a in found]) > 0.5
-    # every unknown voxel occupied (the old rule: no speckle, nothing far enough to be doubtful): few poses left
+    # every unknown voxel occupied (no speckle, nothing far enough to be doubtful): few poses left
     strict = GraspDetector(AntipodalScorer(), dataclasses.replace(CFG, detect=dataclasses.replace(
         CFG.detect, speckle_unknown=0.0, doubt_distance=1.0)))
     assert strict.detect(noisy_vol).counts["free_poses"] < 0.2 * noisy.counts["free_poses"]

@@ -47,3 +47,14 @@ def test_from_a_fusion_volume():
     v = Volume.from_tsdf(fusion)
     assert v.grid == fusion.grid and v.truncation == 0.02
     assert torch.equal(v.tensor(), torch.full((8, 6, 4), -1.0))  # nothing fused yet: all unknown
+
+
+def test_weights_travel_with_the_volume():
+    from cpn_data.tsdf import TSDFVolume
+
+    fusion = TSDFVolume((0.0, 0.0, 0.0), (4, 5, 6), 0.01, 0.02)
+    vol = Volume.from_tsdf(fusion)
+    assert vol.weights.shape == (4, 5, 6) and float(vol.weights_tensor("cpu").max()) == 0.0  # nothing fused yet
+    assert Volume.from_arrays(np.zeros((4, 5, 6)), (0, 0, 0), 0.01, 0.02).weights_tensor("cpu") is None
+    with pytest.raises(InputError, match="weights shape"):
+        Volume.from_arrays(np.zeros((4, 5, 6)), (0, 0, 0), 0.01, 0.02, weights=np.zeros((4, 5, 5)))

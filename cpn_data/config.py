@@ -219,7 +219,7 @@ class DetectConfig:
     ray_max: float = 0.08  # search end (m): the gripper's max width
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
     min_pairs: int = 32  # at least this many pairs go on, whatever the fraction ...
-    max_top_pairs: int = 48  # ... and at most this many (each gets `approaches` poses to collision-check)
+    max_top_pairs: int = 40  # ... and at most this many (each gets `approaches` poses to collision-check)
     approaches: int = 32  # approach vectors per pair, spread over the arc not coming from below the table
     max_approach_z: float = 0.0  # approach vectors' z component at most this (0: none pointing up)
     table_clearance: float = 0.002  # grasp depth: the TCP moves back until the hand's lowest point is this far

@@ -55,7 +55,7 @@ def _rerender(sc, labels_dir: Path):
 
     if not labels_dir.is_dir():
         raise CpnError(f"labels folder {labels_dir} not found (pass --labels)")
-    cfg = config_from_dict(sc.config)
+    cfg = config_from_dict({k: sc.config[k] for k in ("tsdf", "scene") if k in sc.config})  # what it needs
     labels = [load_object(labels_dir, n) for n in sc.names]
     with World() as world:
         world.add_tray(scene_tray(cfg))

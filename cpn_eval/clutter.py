@@ -173,7 +173,7 @@ def _png(job: EvalJob, name: str, result, grasp, outcome: Outcome | None) -> str
     path = Path(job.out) / "png" / f"{name}.png"
     title = f"{name}: {outcome.reason if outcome else 'no grasp'} ({job.scorer})"
     shown = [grasp] + [g for g in result.grasps if g is not grasp] if grasp is not None else []
-    plot_grasps(path, result.contacts.vertices, result.contacts.faces, shown, job.cfg.detect.width_margin,
+    plot_grasps(path, result.contacts.vertices, result.contacts.faces, shown, job.cfg.gripper.width_margin,
                 title=title)
     return str(path)
 

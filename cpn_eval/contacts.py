@@ -1,6 +1,9 @@
 """Contact sampling on a TSDF: surface points and their opposite contacts.
 
-For every marching-cubes vertex p1 of the smoothed TSDF, the outward normal n1
+Marching cubes runs at ``detect.mc_step`` from the first voxel layer at or
+above ``detect.min_contact_z`` (so a low object's short sides get a row of
+vertices as low as allowed). For every vertex p1 of the smoothed TSDF, the
+outward normal n1
 is the smoothed TSDF's gradient there (central differences, one voxel either
 side, read trilinearly); the opposite contact p2 is the first point along -n1
 where the smoothed TSDF turns from negative (inside) to positive (free), searched
@@ -8,7 +11,11 @@ at ``detect.ray_steps`` samples between ``detect.ray_min`` and
 ``detect.ray_max`` and interpolated linearly between the two samples that
 bracket the crossing. A ray that starts outside (the first sample is not
 negative) or never reaches free space within ``ray_max`` is dropped, so every
-pair is at most the gripper's maximum width wide.
+pair is at most the gripper's maximum width wide. A vertex below
+``detect.low_height`` whose normal is 10 to 60 degrees from level casts a
+second, level ray (along -n1 with its z part removed): a low object is grasped with a
+level closing axis, since a tilted one drops the lower finger into the table,
+and its sides' normals lean where the object meets the table.
 
 Everything runs in torch on the volume's device except marching cubes
 (scikit-image, on the CPU).
@@ -24,6 +31,10 @@ from skimage.measure import marching_cubes
 
 from cpn_data.tsdf import gaussian_smooth
 from cpn_eval.volume import Sampler, Volume
+
+# A low vertex casts a level ray too when its normal's |z| lies in this range: 10 to 60 deg from level (a
+# more level normal's own ray is level already).
+LEVEL_RAY_NZ = (0.174, 0.866)
 
 
 @dataclass
@@ -95,54 +106,65 @@ def surface_vertices(smoothed: np.ndarray, step: int, k0: int = 0) -> tuple[np.n
     return verts.astype(np.float32), faces.astype(np.int64)
 
 
-def sample_contacts(volume: Volume, cfg, device=None) -> Contacts:
+def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | None = None) -> Contacts:
     """Contact pairs of a TSDF (the detector's first stage).
 
     volume: :class:`cpn_eval.volume.Volume`. cfg: the full
     :class:`cpn_data.config.Config` (uses ``cfg.tsdf.smooth_kernel``,
     ``cfg.tsdf.smooth_sigma2`` and ``cfg.detect``). device: torch device for
-    the work (default: where the TSDF is). Vertices below
-    ``detect.min_contact_z`` (world, metres) are skipped: no grasp centred
-    there clears the table. Returns :class:`Contacts`.
+    the work (default: where the TSDF is). surface: optional (nx, ny, nz)
+    float32 TSDF on that device to find the surface in instead of the volume's
+    (the detector passes it with its speckle filled, :mod:`cpn_eval.unknown`);
+    ``Contacts.tsdf`` stays the volume's. Vertices below
+    ``detect.min_contact_z`` (world, metres) are skipped: even with the
+    deepest grasp depth the fingertips would not clear the table. Returns
+    :class:`Contacts`.
     """
     d = cfg.detect
     grid = volume.grid
     raw = volume.tensor(device)
     device = raw.device
+    surface = raw if surface is None else surface.to(device=device, dtype=torch.float32)
     vs = grid.voxel_size
     origin = torch.tensor(grid.origin, dtype=torch.float32, device=device)
     timings = {}
 
     # 1. Gaussian smoothing
     t = time.perf_counter()
-    smoothed = gaussian_smooth(raw, cfg.tsdf.smooth_kernel, cfg.tsdf.smooth_sigma2)
+    smoothed = gaussian_smooth(surface, cfg.tsdf.smooth_kernel, cfg.tsdf.smooth_sigma2)
     sync_device(device)
     timings["smoothing"] = 1e3 * (time.perf_counter() - t)
 
-    # 2. marching cubes, above min_contact_z only
+    # 2. marching cubes from the first layer at or above min_contact_z
     t = time.perf_counter()
-    k0 = int(np.clip(np.floor((d.min_contact_z - grid.origin[2]) / vs - 0.5), 0, grid.shape[2] - 1))
+    k0 = int(np.clip(np.ceil((d.min_contact_z - grid.origin[2]) / vs - 0.5), 0, grid.shape[2] - 1))
     verts, faces = surface_vertices(smoothed.cpu().numpy(), d.mc_step, k0)
     u1 = torch.as_tensor(verts, device=device)
     u1 = u1[grid.origin[2] + (u1[:, 2] + 0.5) * vs >= d.min_contact_z]
     timings["marching_cubes"] = 1e3 * (time.perf_counter() - t)
 
-    # 3. normals from the TSDF gradient, and the opposite contacts along -n1
+    # 3. normals from the TSDF gradient, and the opposite contacts along -n1 (and level rays near the table)
     t = time.perf_counter()
     sample = Sampler(smoothed)
     n1, ok = _unit(sample.gradient(u1))
     u1, n1 = u1[ok], n1[ok]
+    ray = n1
+    tilt = n1[:, 2].abs()
+    low = (grid.origin[2] + (u1[:, 2] + 0.5) * vs < d.low_height) & (tilt > LEVEL_RAY_NZ[0]) & (tilt < LEVEL_RAY_NZ[1])
+    if bool(low.any()):
+        level, _ = _unit(n1[low] * n1.new_tensor([1.0, 1.0, 0.0]))
+        u1, n1, ray = torch.cat([u1, u1[low]]), torch.cat([n1, n1[low]]), torch.cat([ray, level])
     s = torch.linspace(d.ray_min, d.ray_max, d.ray_steps, device=device) / vs  # (S,) voxels along the ray
-    rays = u1[:, None, :] - n1[:, None, :] * s[None, :, None]  # (N, S, 3)
+    rays = u1[:, None, :] - ray[:, None, :] * s[None, :, None]  # (N, S, 3)
     val = sample(rays)  # (N, S)
     free = val >= 0
     first = torch.argmax(free.to(torch.uint8), dim=1)  # first free sample (0 if none)
     keep = (val[:, 0] < 0) & free.any(dim=1)
-    u1, n1, val, first = u1[keep], n1[keep], val[keep], first[keep]
+    u1, n1, ray, val, first = u1[keep], n1[keep], ray[keep], val[keep], first[keep]
     rows = torch.arange(len(first), device=device)
     v0, v1 = val[rows, first - 1], val[rows, first]  # bracket: v0 < 0 <= v1
     depth = s[first - 1] + (v0 / (v0 - v1)) * (s[first] - s[first - 1])  # voxels
-    u2 = u1 - n1 * depth[:, None]
+    u2 = u1 - ray * depth[:, None]
     n2, ok = _unit(sample.gradient(u2))
     u1, u2, n1, n2 = u1[ok], u2[ok], n1[ok], n2[ok]
     p1 = origin + (u1 + 0.5) * vs

@@ -1,7 +1,7 @@
 """Executing one grasp in simulation, with the floating hand (VGN protocol) or the arm.
 
 A grasp is a :class:`cpn_eval.detector.Grasp` (T_world_tcp and width). The
-hand opens to min(width + ``detect.width_margin``, ``eval.max_width``), the
+hand opens to min(width + ``gripper.width_margin``, ``eval.max_width``), the
 opening the detector checked for collisions. The pre-grasp is
 ``eval.pregrasp_distance`` back along the approach; after closing, the hand
 retreats ``eval.lift_height`` back along the approach, or straight up for
@@ -41,7 +41,7 @@ class Outcome:
 
 def opening_for(grasp, cfg) -> float:
     """The opening (m) the hand takes before closing on ``grasp``."""
-    return float(min(grasp.width + cfg.detect.width_margin, cfg.eval.max_width))
+    return float(min(grasp.width + cfg.gripper.width_margin, cfg.eval.max_width))
 
 
 def pregrasp_pose(T_world_tcp: np.ndarray, distance: float) -> np.ndarray:

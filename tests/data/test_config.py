@@ -38,7 +38,14 @@ def test_moved_key_names_its_new_name(tmp_path):
 def test_one_opening_margin_for_labels_and_detection():
     for name in ("default.toml", "paper.toml"):
         cfg = load_config(PROJECT_ROOT / "configs" / name)
-        assert cfg.gripper.width_margin == 0.02 == cfg.detect.width_margin
+        assert cfg.gripper.width_margin == 0.02 and not hasattr(cfg.detect, "width_margin")
+
+
+def test_detect_width_margin_moved(tmp_path):
+    p = tmp_path / "old.toml"
+    p.write_text("[detect]\nwidth_margin = 0.02\n")
+    with pytest.raises(ConfigError, match="'detect.width_margin' is now 'gripper.width_margin'"):
+        load_config(p)
 
 
 def test_wrong_type_and_bad_value(tmp_path):

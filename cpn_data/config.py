@@ -231,6 +231,7 @@ class TrainConfig:
 @dataclass(frozen=True)
 class DetectConfig:
     mc_step: int = 2  # marching-cubes step size (voxels)
+    observed_surface: bool = True  # contacts only where the surface's inner band was seen (no view-edge surfaces)
     low_height: float = 0.02  # surface vertices below this world height (m) with tilted normals also search
     #   for the opposite contact along a level ray (low objects are grasped with a level closing axis)
     min_contact_z: float = 0.005  # surface vertices below this world height (m) are skipped: the table, and

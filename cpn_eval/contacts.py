@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from skimage.measure import marching_cubes
 
 from cpn_data.tsdf import gaussian_smooth
@@ -35,6 +36,8 @@ from cpn_eval.volume import Sampler, Volume
 # A low vertex casts a level ray too when its normal's |z| lies in this range: 10 to 60 deg from level (a
 # more level normal's own ray is level already).
 LEVEL_RAY_NZ = (0.174, 0.866)
+# A voxel above -1 + this is observed (never-observed voxels hold exactly -1, DESIGN.md section 3).
+UNKNOWN_BAND = 1e-3
 
 
 @dataclass
@@ -106,6 +109,21 @@ def surface_vertices(smoothed: np.ndarray, step: int, k0: int = 0) -> tuple[np.n
     return verts.astype(np.float32), faces.astype(np.int64)
 
 
+def on_observed_surface(tsdf: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """(N,) bool: a voxel within one of the points ``u`` (N, 3) (voxel coordinates) is observed inside a surface.
+
+    A real surface has its inner truncation band seen (-1 < TSDF < 0). The zero level between
+    seen free space and never-observed space (-1: the edge of every camera's view, the shadow
+    behind an object) has none, and contacts there would be on no object.
+    """
+    band = ((tsdf > -1.0 + UNKNOWN_BAND) & (tsdf < 0)).to(torch.float32)[None, None]
+    near = F.max_pool3d(band, 3, stride=1, padding=1)[0, 0] > 0
+    i = torch.round(u).long()
+    for a in range(3):
+        i[:, a] = i[:, a].clamp(0, tsdf.shape[a] - 1)
+    return near[i[:, 0], i[:, 1], i[:, 2]]
+
+
 def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | None = None) -> Contacts:
     """Contact pairs of a TSDF (the detector's first stage).
 
@@ -141,6 +159,8 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
     verts, faces = surface_vertices(smoothed.cpu().numpy(), d.mc_step, k0)
     u1 = torch.as_tensor(verts, device=device)
     u1 = u1[grid.origin[2] + (u1[:, 2] + 0.5) * vs >= d.min_contact_z]
+    if d.observed_surface:
+        u1 = u1[on_observed_surface(surface, u1)]
     timings["marching_cubes"] = 1e3 * (time.perf_counter() - t)
 
     # 3. normals from the TSDF gradient, and the opposite contacts along -n1 (and level rays near the table)

@@ -55,3 +55,20 @@ def test_wide_cube_gives_no_pairs():
 
 def test_empty_scene_gives_no_pairs():
     assert len(sample_contacts(tsdf_volume([], GRID), Config())) == 0
+
+
+def test_no_contacts_on_the_edge_of_the_views():
+    vol = cube_on_table(0.04, GRID, CENTRE)
+    tsdf = np.array(vol.tsdf, copy=True)
+    tsdf[5:15, 5:40, 20:35] = -1.0  # a 3 cm slab no camera saw in free space (a shadow): its faces are zero levels
+    edge = type(vol)(tsdf, vol.grid, vol.truncation)
+    cfg = Config()
+    kept = sample_contacts(edge, cfg)
+    import dataclasses
+
+    off = sample_contacts(edge, dataclasses.replace(cfg, detect=dataclasses.replace(cfg.detect, observed_surface=False)))
+    slab = lambda p: (p[:, 0] < 16 * 0.003) & (p[:, 1] < 41 * 0.003)  # noqa: E731
+    assert int(slab(off.p1.numpy()).sum()) > 10  # without the rule the slab's faces give pairs
+    assert int(slab(kept.p1.numpy()).sum()) == 0
+    cube = sample_contacts(vol, cfg)
+    assert len(kept) == len(cube)  # the cube's own pairs are all kept

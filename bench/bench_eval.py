@@ -42,7 +42,7 @@ def cell_name(robot, mode, n, scorer, noisy) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--suite", choices=sorted(SUITES), action="append", required=True)
+    ap.add_argument("--suite", choices=sorted(SUITES), action="append", help="(repeatable; default: hand)")
     ap.add_argument("--objects", default="procedural-test")
     ap.add_argument("--rounds", type=int, default=40)
     ap.add_argument("--workers", type=int, default=2)
@@ -54,6 +54,7 @@ def main() -> None:
                     "(repeatable), e.g. hand_pile")
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args()
+    args.suite = args.suite or ["hand"]
 
     rows = []
     for suite in args.suite:

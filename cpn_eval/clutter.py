@@ -35,9 +35,11 @@ from cpn_data.batch import Item, run_batch, shard_items, write_text_atomic
 from cpn_data.config import Config, settings_diff
 from cpn_data.errors import InputError
 from cpn_data.geometry import make_transform
+from cpn_data.grid import Grid
 from cpn_data.objects import resolve_objects
 from cpn_data.tsdf import TSDFVolume
 from cpn_eval import clutter_scene, eval_metrics
+from cpn_eval.contacts import observed_faces
 from cpn_eval.detector import GraspDetector
 from cpn_eval.grasping import ArmMotion, Outcome, execute_hand, grasp_with_arm
 from cpn_eval.scorers import make_scorer
@@ -173,7 +175,8 @@ def _png(job: EvalJob, name: str, result, grasp, outcome: Outcome | None) -> str
     path = Path(job.out) / "png" / f"{name}.png"
     title = f"{name}: {outcome.reason if outcome else 'no grasp'} ({job.scorer})"
     shown = [grasp] + [g for g in result.grasps if g is not grasp] if grasp is not None else []
-    plot_grasps(path, result.contacts.vertices, result.contacts.faces, shown, job.cfg.gripper.width_margin,
+    faces = observed_faces(result.contacts, Grid.from_config(job.cfg.tsdf))  # not the edges of the views
+    plot_grasps(path, result.contacts.vertices, faces, shown, job.cfg.gripper.width_margin,
                 title=title)
     return str(path)
 

@@ -124,6 +124,15 @@ def on_observed_surface(tsdf: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     return near[i[:, 0], i[:, 1], i[:, 2]]
 
 
+def observed_faces(contacts: "Contacts", grid) -> np.ndarray:
+    """(F', 3) the faces of ``contacts.faces`` whose three vertices lie on observed surfaces (for drawing)."""
+    if len(contacts.faces) == 0:
+        return contacts.faces
+    u = torch.as_tensor(grid.world_to_voxel(contacts.vertices), dtype=torch.float32, device=contacts.tsdf.device)
+    seen = on_observed_surface(contacts.tsdf, u).cpu().numpy()
+    return contacts.faces[seen[contacts.faces].all(axis=1)]
+
+
 def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | None = None) -> Contacts:
     """Contact pairs of a TSDF (the detector's first stage).
 

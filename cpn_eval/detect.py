@@ -12,6 +12,7 @@ import torch
 from cpn_data.errors import ConfigError, InputError
 from cpn_data.resources import shipped
 from cpn_data.store import read_scene_volume, scene_volume_keys
+from cpn_eval.contacts import observed_faces
 from cpn_eval.detector import GraspDetector
 from cpn_eval.scorers import make_scorer
 from cpn_eval.volume import Volume
@@ -115,7 +116,7 @@ def detect_file(cfg, scene_path, out_json, volume: str | None = None, scorer: st
     if png is not None:
         from cpn_eval.grasp_plot import plot_grasps
 
-        plot_grasps(Path(png), result.contacts.vertices, result.contacts.faces, result.grasps,
+        plot_grasps(Path(png), result.contacts.vertices, observed_faces(result.contacts, vol.grid), result.grasps,
                     cfg.gripper.width_margin, title=f"{scene_path.name} {name} ({scorer})")
     best = result.grasps[0].to_dict() if result.grasps else None
     return {"out": str(out_json), "png": None if png is None else str(png), "volume": name, "scorer": scorer,

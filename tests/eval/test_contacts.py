@@ -72,3 +72,16 @@ def test_no_contacts_on_the_edge_of_the_views():
     assert int(slab(kept.p1.numpy()).sum()) == 0
     cube = sample_contacts(vol, cfg)
     assert len(kept) == len(cube)  # the cube's own pairs are all kept
+
+
+def test_observed_faces_drop_the_edge_of_the_views():
+    from cpn_eval.contacts import observed_faces
+
+    vol = cube_on_table(0.04, GRID, CENTRE)
+    tsdf = np.array(vol.tsdf, copy=True)
+    tsdf[5:15, 5:40, 20:35] = -1.0
+    c = sample_contacts(type(vol)(tsdf, vol.grid, vol.truncation), Config())
+    kept = observed_faces(c, vol.grid)
+    centres = c.vertices[kept].mean(axis=1)
+    assert 0 < len(kept) < len(c.faces)
+    assert not np.any((centres[:, 0] < 16 * 0.003) & (centres[:, 1] < 41 * 0.003) & (centres[:, 2] > 0.04))

@@ -114,14 +114,17 @@ def on_observed_surface(tsdf: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 
     A real surface has its inner truncation band seen (-1 < TSDF < 0). The zero level between
     seen free space and never-observed space (-1: the edge of every camera's view, the shadow
-    behind an object) has none, and contacts there would be on no object.
+    behind an object) has none, and contacts there would be on no object. Looks up the 27
+    voxels around each point's nearest voxel.
     """
-    band = ((tsdf > -1.0 + UNKNOWN_BAND) & (tsdf < 0)).to(torch.float32)[None, None]
-    near = F.max_pool3d(band, 3, stride=1, padding=1)[0, 0] > 0
-    i = torch.round(u).long()
-    for a in range(3):
-        i[:, a] = i[:, a].clamp(0, tsdf.shape[a] - 1)
-    return near[i[:, 0], i[:, 1], i[:, 2]]
+    if len(u) == 0:
+        return torch.zeros(0, dtype=torch.bool, device=u.device)
+    hi = torch.tensor(tsdf.shape, device=u.device) - 1
+    base = torch.round(u).long()
+    offsets = torch.stack(torch.meshgrid(*[torch.arange(-1, 2, device=u.device)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    idx = torch.minimum(torch.maximum(base[:, None, :] + offsets, torch.zeros_like(hi)), hi)  # (N, 27, 3)
+    v = tsdf[idx[..., 0], idx[..., 1], idx[..., 2]]
+    return ((v > -1.0 + UNKNOWN_BAND) & (v < 0)).any(dim=1)
 
 
 def observed_faces(contacts: "Contacts", grid) -> np.ndarray:

@@ -106,13 +106,29 @@ def fill_speckle(tsdf: torch.Tensor, unknown: torch.Tensor, speckle: torch.Tenso
     """``tsdf`` with each speckle voxel set to the mean of its observed 3x3x3 neighbours (+1 if none).
 
     A missing pixel's voxel next to a surface keeps the surface where its neighbours
-    put it (+1 there would dent the surface and move contacts and normals).
+    put it (+1 there would dent the surface and move contacts and normals). Only the
+    speckle voxels' neighbourhoods are read.
     """
-    observed = (~unknown).to(torch.float32)[None, None]
-    total = F.avg_pool3d(tsdf[None, None] * observed, 3, stride=1, padding=1)[0, 0]
-    count = F.avg_pool3d(observed, 3, stride=1, padding=1)[0, 0]
-    mean = torch.where(count > 0, total / count.clamp(min=1e-6), torch.ones_like(tsdf))
-    return torch.where(speckle, mean, tsdf)
+    out = tsdf.clone()
+    flat_speckle = torch.nonzero(speckle.reshape(-1)).squeeze(1)  # (S,)
+    if len(flat_speckle) == 0:
+        return out
+    nx, ny, nz = tsdf.shape
+    # pad by one voxel (unknown, so it never counts) and read the 27 neighbours by flat index
+    seen = F.pad((~unknown).to(torch.float32)[None, None], (1, 1, 1, 1, 1, 1))[0, 0].reshape(-1)
+    values = F.pad(tsdf[None, None], (1, 1, 1, 1, 1, 1))[0, 0].reshape(-1) * seen
+    i, rest = flat_speckle // (ny * nz), flat_speckle % (ny * nz)
+    j, k = rest // nz, rest % nz
+    sy, sz = (nz + 2), 1
+    sx = (ny + 2) * (nz + 2)
+    centre = (i + 1) * sx + (j + 1) * sy + (k + 1) * sz  # (S,) flat index in the padded grid
+    d = torch.arange(-1, 2, device=tsdf.device)
+    offsets = (d[:, None, None] * sx + d[None, :, None] * sy + d[None, None, :] * sz).reshape(-1)  # (27,)
+    idx = centre[:, None] + offsets  # (S, 27)
+    count = seen[idx].sum(dim=1)
+    mean = torch.where(count > 0, values[idx].sum(dim=1) / count.clamp(min=1.0), 1.0)
+    out.view(-1)[flat_speckle] = mean.to(out.dtype)
+    return out
 
 
 def _blocks(x: torch.Tensor) -> torch.Tensor:

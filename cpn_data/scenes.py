@@ -29,7 +29,6 @@ from __future__ import annotations
 import fcntl
 import functools
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass

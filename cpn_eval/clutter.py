@@ -79,29 +79,20 @@ def detector_for(job: EvalJob, index: int) -> GraspDetector:
 
 
 def detect(detector: GraspDetector, volume: Volume, world):
-    """Grasps on ``volume``, the tray walls given as known obstacles where the detector takes them."""
-    walls = clutter_scene.obstacles(world)
-    try:
-        return detector.detect(volume, obstacles=walls)
-    except TypeError:  # a detector without obstacle support
-        return detector.detect(volume)
+    """Grasps on ``volume``, with the world's tray walls as known obstacles."""
+    return detector.detect(volume, obstacles=clutter_scene.obstacles(world))
 
 
-def fuse_views(cfg, world, K, extrinsics, size, add_noise: bool, rng) -> tuple[TSDFVolume, np.ndarray]:
-    """Render ``extrinsics`` (V, 4, 4) T_cam_world views, optionally noisy, fused into a new TSDF.
-
-    Returns (fusion, rgb of the first view (H, W, 3) uint8).
-    """
+def fuse_views(cfg, world, K, extrinsics, size, add_noise: bool, rng) -> TSDFVolume:
+    """Render ``extrinsics`` (V, 4, 4) T_cam_world views (size = (W, H) px), optionally noisy, into a new TSDF."""
     fusion = TSDFVolume.from_config(cfg.tsdf)
     width, height = size
-    first = None
     for T in extrinsics:
-        rgb, depth, _ = camera.render(world.client, K, T, width, height, cfg.scene.near, cfg.scene.far)
-        first = rgb if first is None else first
+        _, depth, _ = camera.render(world.client, K, T, width, height, cfg.scene.near, cfg.scene.far)
         if add_noise:
             depth = noise.kinect_noise(depth, K, rng)
         fusion.integrate(depth, K, T)
-    return fusion, first
+    return fusion
 
 
 # ---------------------------------------------------------------------- one attempt
@@ -115,7 +106,7 @@ def _attempt_hand(job: EvalJob, world, detector, rng) -> tuple:
     cfg = job.cfg
     t = time.perf_counter()
     K, views, size = clutter_scene.hand_views(cfg)
-    fusion, _ = fuse_views(cfg, world, K, views, size, job.noise, rng)
+    fusion = fuse_views(cfg, world, K, views, size, job.noise, rng)
     observe = 1e3 * (time.perf_counter() - t)
     result = detect(detector, Volume.from_tsdf(fusion), world)
     timing = {"observe": observe, "detect": result.timings_ms["total"]}
@@ -132,7 +123,7 @@ def _attempt_arm_open_loop(job: EvalJob, world, arm, home, detector, rng) -> tup
     sc = cfg.scene
     K = camera.intrinsics_from_fov(sc.width, sc.height, sc.fov_y)
     views = camera.sample_views(rng, centre, sc.radius, sc.polar, sc.views)
-    fusion, _ = fuse_views(cfg, world, K, views, (sc.width, sc.height), job.noise, rng)
+    fusion = fuse_views(cfg, world, K, views, (sc.width, sc.height), job.noise, rng)
     observe = 1e3 * (time.perf_counter() - t)
     result = detect(detector, Volume.from_tsdf(fusion), world)
     timing = {"observe": observe, "detect": result.timings_ms["total"]}
@@ -194,10 +185,12 @@ def _scene_png(job: EvalJob, world, name: str) -> None:
     cv2.imwrite(str(path), rgb[..., ::-1])
 
 
-def run_attempts(job: EvalJob, world, index: int, rng, max_attempts: int, name: str) -> tuple[list, str]:
+def run_attempts(job: EvalJob, world, index: int, rng, max_attempts: int, name: str,
+                 png: bool) -> tuple[list, str]:
     """Attempts on ``world`` until it is clear, max_failures in a row, no grasp, or ``max_attempts``.
 
-    Returns (attempt records, end reason).
+    index: the item (seeds the random scorer); png: draw the first ``eval.png_attempts``
+    attempts. Returns (attempt records, end reason).
     """
     cfg, e = job.cfg, job.cfg.eval
     detector = detector_for(job, index)
@@ -225,7 +218,7 @@ def run_attempts(job: EvalJob, world, index: int, rng, max_attempts: int, name: 
             grasp, outcome, result, timing = closed_loop_attempt(job, world, arm, detector, rng)
         if grasp is None and (outcome is None or outcome.reason == "no_grasp"):
             end = "no_grasp"
-            if index < PNG_ROUNDS and len(attempts) < e.png_attempts and result is not None:
+            if png and len(attempts) < e.png_attempts and result is not None:
                 _png(job, f"{name}_attempt_{len(attempts)}_no_grasp", result, None, None)
             break
         timing.update(outcome.timing_ms)
@@ -236,7 +229,7 @@ def run_attempts(job: EvalJob, world, index: int, rng, max_attempts: int, name: 
         record = {"grasp": _grasp_record(grasp), "success": bool(outcome.success), "reason": outcome.reason,
                   "held": outcome.held, "opening": round(outcome.opening, 4), "detail": outcome.detail, "fell_out": gone,
                   "objects_left": len(world.bodies), "timing_ms": {k: round(v, 1) for k, v in timing.items()}}
-        if index < PNG_ROUNDS and len(attempts) < e.png_attempts:
+        if png and len(attempts) < e.png_attempts:
             record["png"] = _png(job, f"{name}_attempt_{len(attempts)}", result, grasp, outcome)
         attempts.append(record)
         failures = 0 if outcome.success else failures + 1
@@ -256,7 +249,8 @@ def run_round(job: EvalJob, index: int) -> dict:
         if index < PNG_ROUNDS:
             _scene_png(job, world, name)
         placed = len(world.bodies)
-        attempts, end = run_attempts(job, world, index, rng, e.max_attempts_factor * max(placed, 1), name)
+        attempts, end = run_attempts(job, world, index, rng, e.max_attempts_factor * max(placed, 1), name,
+                                     png=index < PNG_ROUNDS)
         left = [b.name for b in world.bodies]
     finally:
         world.close()
@@ -279,8 +273,8 @@ def run_single(job: EvalJob, index: int) -> dict:
             if not world.bodies:
                 trials.append({"success": False, "reason": "left_workspace", "grasp": None})
                 continue
-            attempts, end = run_attempts(job, world, index if trial == 0 else PNG_ROUNDS, rng, 1,
-                                         f"{spec.name}_trial_{trial}")
+            attempts, end = run_attempts(job, world, index, rng, 1, f"{spec.name}_trial_{trial}",
+                                         png=index < PNG_ROUNDS and trial == 0)
         finally:
             world.close()
         trials.append(attempts[0] if attempts else {"success": False, "reason": end, "grasp": None})

@@ -36,7 +36,7 @@ from cpn_data.geometry import make_transform, random_rotation
 from cpn_data.grid import Grid
 from cpn_data.mesh import _from_manifold, repair
 from cpn_data.objects import ObjectSpec, load_object_mesh
-from cpn_data.scenes import object_shape, scene_tray, settle_scene
+from cpn_data.scenes import object_shape, settle_scene
 from cpn_data.simulation import ObjectShape, World
 
 VGN_TABLE_HEIGHT = 0.05  # the table top lies this far above the workspace floor (VGN)

@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from skimage.measure import marching_cubes
 
 from cpn_data.tsdf import gaussian_smooth

@@ -98,7 +98,8 @@ def label_meshes_cmd(
 
 @app.command("train")
 def train_cmd(
-    data: Annotated[Path, typer.Option("--data", help="Folder with scenes/*.h5 (make-scenes' OUT, or OUT/scenes).")],
+    data: Annotated[list[Path], typer.Option("--data", help="Folder with scenes/*.h5 (make-scenes' OUT, or "
+                                                     "OUT/scenes); repeat to join several.")],
     run: Annotated[Path, typer.Option("--run", help="Run folder: checkpoints/{last,best}.pt, metrics.jsonl, "
                                                    "curves.png.")],
     epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Epochs (total, also when resuming).")] = None,

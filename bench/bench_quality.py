@@ -8,8 +8,11 @@ Reports average precision and accuracy (threshold 0.5 for the CPN; for the
 baseline, the friction-cone threshold of the labels, quality >= 1 - atan(mu) / 90 deg)
 on all pairs, at the data's own class balance, and on a balanced resample.
 
-Usage: python bench/bench_quality.py --data OUT --checkpoint RUN/checkpoints/best.pt
-Prints one JSON object.
+Usage: python bench/bench_quality.py --data OUT [--data OUT2 ...] --checkpoint RUN/checkpoints/best.pt
+       [--split val|all] [--markdown]
+Prints one JSON object: all pairs, and per view count (tsdf/<n>) and per object
+count; ``--split all`` scores every scene (scenes of held-out objects, say
+procedural-test), ``--markdown`` also prints the table to stderr.
 """
 from __future__ import annotations
 
@@ -25,12 +28,12 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpn_data.config import load_config  # noqa: E402
-from cpn_data.store import read_scene_volume, scene_volume_keys  # noqa: E402
+from cpn_data.store import read_scene, read_scene_volume, scene_volume_keys  # noqa: E402
 from cpn_data.tsdf import gaussian_smooth  # noqa: E402
 from cpn_eval.volume import Sampler  # noqa: E402
 from cpn_train.checkpoint import load_model  # noqa: E402
 from cpn_train.dataset import scene_files, split_scenes  # noqa: E402
-from cpn_train.metrics import average_precision  # noqa: E402
+from cpn_train.metrics import average_precision, balanced_resample  # noqa: E402
 
 CHUNK = 4096  # pairs per network call
 
@@ -59,46 +62,71 @@ def summary(scores: np.ndarray, labels: np.ndarray, threshold: float) -> dict:
             "accuracy": round(float(np.mean((scores >= threshold) == labels.astype(bool))), 4)}
 
 
-def balanced(scores: np.ndarray, labels: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
-    pos, neg = np.flatnonzero(labels == 1), np.flatnonzero(labels == 0)
-    k = min(len(pos), len(neg))
-    idx = np.concatenate([rng.choice(pos, k, replace=False), rng.choice(neg, k, replace=False)])
-    return scores[idx], labels[idx]
+def report(cpn: np.ndarray, anti: np.ndarray, labels: np.ndarray, anti_threshold: float) -> dict:
+    """AP and accuracy of both scorers on all pairs (natural balance) and on a balanced resample."""
+    idx = balanced_resample(labels)
+    return {"pairs": int(len(labels)), "positive_share": round(float(labels.mean()), 4),
+            "natural": {"cpn": summary(cpn, labels, 0.5), "antipodal": summary(anti, labels, anti_threshold)},
+            "balanced": {"cpn": summary(cpn[idx], labels[idx], 0.5),
+                         "antipodal": summary(anti[idx], labels[idx], anti_threshold)}}
+
+
+def markdown(result: dict) -> str:
+    """The AP table: one row per group (all, per view count, per object count)."""
+    rows = ["| volumes | pairs | positives | CPN AP (natural) | antipodal AP (natural) | CPN accuracy (natural) "
+            "| CPN AP (balanced) | antipodal AP (balanced) |", "|---|---|---|---|---|---|---|---|"]
+    groups = [("all", result["all"])] + [(f"{n} views", r) for n, r in result["by_views"].items()] + \
+        [(f"{k} objects", r) for k, r in result["by_objects"].items()]
+    for name, r in groups:
+        rows.append(f"| {name} | {r['pairs']} | {100 * r['positive_share']:.1f} % | {r['natural']['cpn']['ap']:.3f} "
+                    f"| {r['natural']['antipodal']['ap']:.3f} | {r['natural']['cpn']['accuracy']:.3f} "
+                    f"| {r['balanced']['cpn']['ap']:.3f} | {r['balanced']['antipodal']['ap']:.3f} |")
+    return "\n".join(rows)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", required=True, type=Path)
+    ap.add_argument("--data", required=True, type=Path, action="append",
+                    help="scene folder (make-scenes' OUT); repeat to join several")
     ap.add_argument("--checkpoint", required=True, type=Path)
     ap.add_argument("--config", type=Path, default=None)
+    ap.add_argument("--split", choices=("val", "all"), default="val",
+                    help="val: the validation scenes of `cpn train`'s split; all: every scene (held-out objects)")
     ap.add_argument("--max-scenes", type=int, default=None)
+    ap.add_argument("--markdown", action="store_true", help="also print the table to stderr")
     args = ap.parse_args()
     cfg = load_config(args.config)
     torch.set_num_threads(2)
     model, meta = load_model(args.checkpoint)
-    _, val = split_scenes(scene_files(args.data), cfg.train.val_fraction)
-    val = val[:args.max_scenes] if args.max_scenes else val
-    cpn, anti, labels, volumes = [], [], [], 0
-    for path in val:
+    files = scene_files(args.data)
+    scenes = split_scenes(files, cfg.train.val_fraction)[1] if args.split == "val" else files
+    scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
+    cpn, anti, labels, views, objects = [], [], [], [], []
+    for path in scenes:
+        num_objects = read_scene(path).num_objects
         for n in scene_volume_keys(path):
             tsdf, pos, neg, _ = read_scene_volume(path, n)
             pairs = np.concatenate([pos, neg])
             labels.append(np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.uint8))
             cpn.append(cpn_scores(model, tsdf, pairs))
             anti.append(antipodal_scores(tsdf, pairs, cfg))
-            volumes += 1
+            views.append(np.full(len(pairs), int(n)))
+            objects.append(np.full(len(pairs), num_objects))
     cpn, anti, labels = np.concatenate(cpn), np.concatenate(anti), np.concatenate(labels)
+    views, objects = np.concatenate(views), np.concatenate(objects)
     anti_threshold = 1 - math.atan(cfg.labels.friction) / (math.pi / 2)
-    rng = np.random.default_rng(0)
-    cb, lb = balanced(cpn, labels, rng)
-    rng = np.random.default_rng(0)
-    ab, _ = balanced(anti, labels, rng)
-    print(json.dumps({
-        "checkpoint": str(args.checkpoint), "epoch": meta["epoch"], "val_scenes": len(val), "volumes": volumes,
-        "pairs": int(len(labels)), "positive_share": round(float(labels.mean()), 4),
-        "all_pairs": {"cpn": summary(cpn, labels, 0.5), "antipodal": summary(anti, labels, anti_threshold)},
-        "balanced": {"cpn": summary(cb, lb, 0.5), "antipodal": summary(ab, lb, anti_threshold)},
-    }, indent=1))
+
+    def group(mask):
+        return report(cpn[mask], anti[mask], labels[mask], anti_threshold)
+
+    result = {"checkpoint": str(args.checkpoint), "epoch": meta["epoch"], "data": [str(d) for d in args.data],
+              "split": args.split, "scenes": len(scenes), "volumes": int(sum(len(scene_volume_keys(p)) for p in scenes)),
+              "all": group(np.ones(len(labels), bool)),
+              "by_views": {int(n): group(views == n) for n in np.unique(views)},
+              "by_objects": {int(k): group(objects == k) for k in np.unique(objects)}}
+    print(json.dumps(result, indent=1))
+    if args.markdown:
+        print(markdown(json.loads(json.dumps(result))), file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -7,8 +7,9 @@ nearly that of its hull is kept as the hull alone. The parts are written as one
 OBJ with an ``o`` group per part (PyBullet makes a compound of their hulls),
 next to the labels: ``labels/<object>.collision.obj``. The first line holds a
 key of the mesh and the settings, so a cache made from other geometry is
-rebuilt, and concurrent workers take a file lock (``.collision.lock``) so an
-object is decomposed once.
+rebuilt, and concurrent workers take a file lock per object
+(``.collision_locks/<object>.lock``) so an object is decomposed once while
+other workers decompose other objects.
 
 Why V-HACD by default and not CoACD: pybullet ships it (no extra dependency)
 and it takes about 1 s per object (resolution 200k, concavity 0.001), against
@@ -36,7 +37,7 @@ from cpn_data.errors import InputError
 
 CACHE_VERSION = 1
 SUFFIX = ".collision.obj"
-LOCK_NAME = ".collision.lock"
+LOCK_DIR = ".collision_locks"  # one lock file per object: workers decompose different objects at once
 
 
 def _key(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> str:
@@ -156,8 +157,8 @@ def collision_file(name: str, vertices: np.ndarray, faces: np.ndarray, cache_dir
     for d in cache_dirs:
         path = Path(d) / f"{name}{SUFFIX}"
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with open(path.parent / LOCK_NAME, "w") as lock:  # one decomposition at a time per folder
+            (path.parent / LOCK_DIR).mkdir(parents=True, exist_ok=True)
+            with open(path.parent / LOCK_DIR / f"{name}.lock", "w") as lock:  # one decomposition per object
                 fcntl.flock(lock, fcntl.LOCK_EX)
                 if _cached_key(path) != key:  # another worker may have written it meanwhile
                     _write_parts(path, convex_parts(vertices, faces, **settings), key)

@@ -215,6 +215,7 @@ class TrainConfig:
     lr_decay: float = 0.95  # exponential learning-rate decay per epoch
     pairs_per_volume: int = 512  # pairs per sample, half positives and half negatives where the scene has both
     pos_weight: float = 1.0  # BCE weight of positives (class weighting)
+    natural_fraction: float = 0.0  # share of each volume's pairs drawn from all its pairs at the data's class balance (the rest half and half)
     val_fraction: float = 0.1  # share of scenes held out for validation (split by scene, at least one)
     augment: bool = True  # random 90-degree turns about z (square xy grid) and x/y flips
     num_workers: int = 0  # DataLoader worker processes
@@ -226,6 +227,8 @@ class TrainConfig:
         _nonnegative(self, "train", "weight_decay", "num_workers", "seed")
         if not 0 <= self.val_fraction < 1:
             raise ConfigError(f"train.val_fraction must be in [0, 1), got {self.val_fraction!r}")
+        if not 0 <= self.natural_fraction <= 1:
+            raise ConfigError(f"train.natural_fraction must be in [0, 1], got {self.natural_fraction!r}")
 
 
 @dataclass(frozen=True)

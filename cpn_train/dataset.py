@@ -20,8 +20,15 @@ from cpn_data.errors import InputError
 from cpn_data.store import read_scene_volume, scene_volume_keys
 
 
-def scene_files(data: Path) -> list[Path]:
-    """The scene files of ``data``: DIR/scenes/*.h5, or DIR/*.h5 when DIR is the scenes folder itself."""
+def scene_files(data: Path | list[Path]) -> list[Path]:
+    """The scene files of ``data``: DIR/scenes/*.h5, or DIR/*.h5 when DIR is the scenes folder itself.
+
+    ``data`` may be a list of such folders (say one per object set or scene mode); their files are joined.
+    """
+    if isinstance(data, (list, tuple)):
+        if not data:
+            raise InputError("no data folder given")
+        return [f for d in data for f in scene_files(d)]
     data = Path(data)
     if not data.is_dir():
         raise InputError(f"{data}: data folder not found")
@@ -35,16 +42,17 @@ def scene_files(data: Path) -> list[Path]:
 def split_scenes(files: list[Path], val_fraction: float) -> tuple[list[Path], list[Path]]:
     """Deterministic train/validation split by scene: (train, val).
 
-    Scenes are ordered by a hash of their file name and the first
+    Scenes are ordered by a hash of their file name (then their path, for the
+    same name in several folders) and the first
     ``round(val_fraction * n)`` (at least one, when ``val_fraction > 0`` and
     there are two or more scenes) go to validation, so adding scenes moves few
     of the old ones. With a single scene, or ``val_fraction = 0``, val is empty.
     """
-    files = sorted(files)
+    files = sorted(files, key=str)
     if val_fraction <= 0 or len(files) < 2:
         return files, []
     n_val = min(len(files) - 1, max(1, round(val_fraction * len(files))))
-    ranked = sorted(files, key=lambda f: (zlib.crc32(f.name.encode()), f.name))
+    ranked = sorted(files, key=lambda f: (zlib.crc32(f.name.encode()), f.name, str(f)))
     val = set(ranked[:n_val])
     return [f for f in files if f not in val], [f for f in files if f in val]
 
@@ -65,6 +73,21 @@ def balanced_pairs(pos: np.ndarray, neg: np.ndarray, count: int, rng: np.random.
             parts.append(source[idx])
             labels.append(np.full(n, label, dtype=np.float32))
     return np.concatenate(parts).astype(np.float32), np.concatenate(labels)
+
+
+def draw_pairs(pos: np.ndarray, neg: np.ndarray, count: int, natural_fraction: float, rng: np.random.Generator):
+    """``count`` pairs: ``round(natural_fraction * count)`` drawn uniformly from all pairs (the data's own
+    class balance), the rest by :func:`balanced_pairs`. Shapes as :func:`balanced_pairs`."""
+    n_nat = int(round(natural_fraction * count))
+    if n_nat == 0:
+        return balanced_pairs(pos, neg, count, rng)
+    everything = np.concatenate([pos, neg])
+    idx = rng.choice(len(everything), size=n_nat, replace=len(everything) < n_nat)
+    pairs, labels = everything[idx].astype(np.float32), (idx < len(pos)).astype(np.float32)
+    if n_nat == count:
+        return pairs, labels
+    bal_pairs, bal_labels = balanced_pairs(pos, neg, count - n_nat, rng)
+    return np.concatenate([bal_pairs, pairs]), np.concatenate([bal_labels, labels])
 
 
 def augment(volume: np.ndarray, pairs: np.ndarray, turns: int, flip_x: bool, flip_y: bool):
@@ -93,18 +116,21 @@ def augment(volume: np.ndarray, pairs: np.ndarray, turns: int, flip_x: bool, fli
 class SceneVolumes(Dataset):
     """Samples ``{"tsdf": (1, nx, ny, nz), "pairs": (P, 2, 3), "labels": (P,), "index": ()}``.
 
-    files: scene files; pairs_per_volume: P; augment: random turns (square xy
+    files: scene files; pairs_per_volume: P, or None for every labelled pair
+    of the volume (P varies: load with batch size 1); otherwise drawn by :func:`draw_pairs` with
+    ``natural_fraction``; augment: random turns (square xy
     grid) and flips; seed: see the module docstring; shape: (nx, ny, nz) every
     volume must have, if given. Missing or corrupt files raise InputError
     naming the file when the dataset is built.
     """
 
-    def __init__(self, files: list[Path], pairs_per_volume: int, augment: bool = False, seed: int = 0,
-                 shape: tuple[int, int, int] | None = None):
+    def __init__(self, files: list[Path], pairs_per_volume: int | None, augment: bool = False, seed: int = 0,
+                 shape: tuple[int, int, int] | None = None, natural_fraction: float = 0.0):
         self.files = [Path(f) for f in files]
         self.shape = tuple(shape) if shape is not None else None
         self.items = [(f, n) for f in self.files for n in scene_volume_keys(f)]
         self.pairs_per_volume = pairs_per_volume
+        self.natural_fraction = natural_fraction
         self.augment = augment
         self.seed = seed
         self.epoch = 0
@@ -128,7 +154,11 @@ class SceneVolumes(Dataset):
         if len(pos) + len(neg) == 0:
             raise InputError(f"{path}: scene has no contact pairs")
         rng = np.random.default_rng([self.seed, self.epoch, idx])
-        pairs, labels = balanced_pairs(pos, neg, self.pairs_per_volume, rng)
+        if self.pairs_per_volume is None:  # every labelled pair (validation at the data's class balance)
+            pairs = np.concatenate([pos, neg]).astype(np.float32)
+            labels = np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.float32)
+        else:
+            pairs, labels = draw_pairs(pos, neg, self.pairs_per_volume, self.natural_fraction, rng)
         if self.augment:
             square = volume.shape[0] == volume.shape[1]
             turns = int(rng.integers(4)) if square else 0

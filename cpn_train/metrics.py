@@ -51,6 +51,26 @@ def binary_metrics(logits: np.ndarray, labels: np.ndarray, pos_weight: float = 1
     }
 
 
+def balanced_resample(labels: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Indices of a balanced resample of (N,) labels: min(#pos, #neg) of each class, drawn without replacement."""
+    y = np.asarray(labels).ravel() > 0.5
+    pos, neg = np.flatnonzero(y), np.flatnonzero(~y)
+    k = min(len(pos), len(neg))
+    rng = np.random.default_rng(seed)
+    return np.concatenate([rng.choice(pos, k, replace=False), rng.choice(neg, k, replace=False)])
+
+
+def natural_and_balanced(logits: np.ndarray, labels: np.ndarray, pos_weight: float = 1.0) -> dict:
+    """:func:`binary_metrics` on all pairs (the data's own class balance) plus ``balanced_<key>`` on a
+    balanced resample of them and ``positive_share``, the positives' share of all pairs."""
+    logits, labels = np.asarray(logits).ravel(), np.asarray(labels).ravel()
+    out = binary_metrics(logits, labels, pos_weight)
+    idx = balanced_resample(labels)
+    out.update({f"balanced_{k}": v for k, v in binary_metrics(logits[idx], labels[idx], pos_weight).items()})
+    out["positive_share"] = float(np.mean(labels > 0.5)) if len(labels) else float("nan")
+    return out
+
+
 def json_safe(d: dict) -> dict:
     """NaN and infinity -> None, so the dict writes as standard JSON."""
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
@@ -72,8 +92,9 @@ def plot_curves(rows: list[dict], path: Path) -> None:
     ax0.plot(epochs, col("val_loss"), "o-", label="validation")
     ax0.set(xlabel="epoch", ylabel="BCE loss", title="loss")
     ax0.legend()
-    for key in ("accuracy", "precision", "recall", "ap"):
-        ax1.plot(epochs, col(f"val_{key}"), "o-", label=key)
+    for key in ("accuracy", "precision", "recall", "ap", "balanced_ap"):
+        if any(r.get(f"val_{key}") is not None for r in rows):
+            ax1.plot(epochs, col(f"val_{key}"), "o-", label=key.replace("_", " "))
     ax1.set(xlabel="epoch", ylim=(0, 1.02), title="validation")
     ax1.legend()
     fig.tight_layout()

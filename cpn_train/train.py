@@ -35,7 +35,7 @@ from cpn_data.errors import ConfigError, CpnError, InputError
 from cpn_data.store import read_scene
 from cpn_train.checkpoint import load_checkpoint, load_weights, model_config, save_checkpoint, unwrap
 from cpn_train.dataset import SceneVolumes, scene_files, split_scenes
-from cpn_train.metrics import binary_metrics, json_safe, plot_curves
+from cpn_train.metrics import json_safe, natural_and_balanced, plot_curves
 from cpn_train.model import CPN
 
 
@@ -110,7 +110,8 @@ def _loader(dataset, batch: int, workers: int, sampler=None, cuda: bool = False)
 
 @torch.no_grad()
 def evaluate(model: CPN, loader: DataLoader, device: torch.device, amp_dtype, pos_weight: float) -> dict:
-    """Validation metrics of ``model`` over ``loader``, gathered over all processes."""
+    """Validation metrics of ``model`` over ``loader`` (every labelled pair of each volume), gathered over
+    all processes: the plain keys at the data's class balance, ``balanced_*`` on a balanced resample."""
     model.eval()
     logits, labels = [], []
     for batch in loader:
@@ -123,7 +124,8 @@ def evaluate(model: CPN, loader: DataLoader, device: torch.device, amp_dtype, po
     if dist.is_initialized():
         parts = [None] * dist.get_world_size()
         dist.all_gather_object(parts, part)
-    return binary_metrics(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]), pos_weight)
+    return natural_and_balanced(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
+                                pos_weight)
 
 
 # Settings a resumed run may change: the total epochs, and DataLoader processes (they do not change the result).
@@ -156,9 +158,9 @@ def _init_state(init: Path, tsdf_cfg: TsdfConfig) -> dict:
     return state
 
 
-def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str | None = None,
+def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False, device: str | None = None,
           init: Path | None = None) -> dict:
-    """Train the CPN on ``data`` (a folder with scenes/*.h5, or the scenes folder) into ``run``.
+    """Train the CPN on ``data`` (a folder with scenes/*.h5, or the scenes folder, or a list of them) into ``run``.
 
     Writes RUN/config.json, RUN/checkpoints/{last,best}.pt (best by validation
     average precision), RUN/metrics.jsonl (one line per epoch), RUN/curves.png.
@@ -183,8 +185,9 @@ def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str 
     files = scene_files(data)
     train_files, val_files = split_scenes(files, tc.val_fraction)
     tsdf_cfg = _data_grid(files[0], cfg.tsdf)
-    train_set = SceneVolumes(train_files, tc.pairs_per_volume, tc.augment, tc.seed, tsdf_cfg.shape)
-    val_set = SceneVolumes(val_files or train_files, tc.pairs_per_volume, False, tc.seed, tsdf_cfg.shape)
+    train_set = SceneVolumes(train_files, tc.pairs_per_volume, tc.augment, tc.seed, tsdf_cfg.shape,
+                             tc.natural_fraction)
+    val_set = SceneVolumes(val_files or train_files, None, False, tc.seed, tsdf_cfg.shape)  # every pair
 
     # processes: torchrun sets WORLD_SIZE, RANK and LOCAL_RANK
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -227,8 +230,8 @@ def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str 
 
         per_rank = max(1, tc.batch_size // world)
         sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=tc.seed)
-        val_loader = _loader(Subset(val_set, range(rank, len(val_set), world)), per_rank, tc.num_workers,
-                             cuda=dev.type == "cuda")
+        val_loader = _loader(Subset(val_set, range(rank, len(val_set), world)), 1, tc.num_workers,
+                             cuda=dev.type == "cuda")  # one volume per step: pair counts differ
         pos_weight = torch.tensor(tc.pos_weight, device=dev)
         if main:
             run.mkdir(parents=True, exist_ok=True)
@@ -294,7 +297,8 @@ def train(cfg: Config, data: Path, run: Path, resume: bool = False, device: str 
                     f.write(json.dumps(metrics) + "\n")
                 plot_curves(rows, run / "curves.png")
                 tqdm.write(f"epoch {epoch + 1}/{tc.epochs}: train loss {metrics['train_loss']:.4f}, "
-                           f"val loss {val['loss']:.4f}, acc {val['accuracy']:.3f}, AP {val['ap']:.3f}",
+                           f"val loss {val['loss']:.4f}, acc {val['accuracy']:.3f}, AP {val['ap']:.3f} "
+                           f"(balanced: acc {val['balanced_accuracy']:.3f}, AP {val['balanced_ap']:.3f})",
                            file=sys.stderr)
 
         if dist.is_initialized():

@@ -7,8 +7,8 @@ import torch
 
 from cpn_data.errors import InputError
 from cpn_data.grid import trilinear
-from cpn_data.store import read_scene
-from cpn_train.dataset import SceneVolumes, augment, balanced_pairs, scene_files, split_scenes
+from cpn_data.store import read_scene, read_scene_volume, scene_volume_keys
+from cpn_train.dataset import SceneVolumes, augment, balanced_pairs, draw_pairs, scene_files, split_scenes
 
 from tests.train.train_fixtures import SHAPE, make_scene, write_scenes
 
@@ -21,6 +21,19 @@ def test_scene_files_accepts_the_output_folder_or_its_scenes_folder(scenes, tmp_
         scene_files(tmp_path)
     with pytest.raises(InputError, match="missing_dir: data folder not found"):
         scene_files(tmp_path / "missing_dir")
+
+
+def test_scene_files_joins_several_folders(scenes, tmp_path):
+    other = tmp_path / "other"
+    write_scenes(other, 2)
+    files = scene_files([scenes, other])
+    assert len(files) == 6 and files[:4] == scene_files(scenes) and files[4:] == scene_files(other)
+    # the same file names in two folders are two scenes, split apart deterministically
+    train, val = split_scenes(files, 0.5)
+    assert len(val) == 3 and set(train).isdisjoint(val) and set(train) | set(val) == set(files)
+    assert split_scenes(list(reversed(files)), 0.5) == (train, val)
+    with pytest.raises(InputError, match="missing: data folder not found"):
+        scene_files([scenes, tmp_path / "missing"])
 
 
 def test_split_is_by_scene_deterministic_and_disjoint(tmp_path):
@@ -50,6 +63,28 @@ def test_balanced_pairs():
     assert labels.sum() == 31
     _, labels = balanced_pairs(pos, neg, 7, rng)
     assert labels.sum() == 3
+
+
+def test_draw_pairs_mixes_natural_and_balanced_draws():
+    pos = np.ones((10, 2, 3), np.float32)
+    neg = np.zeros((990, 2, 3), np.float32)  # 1 % positive
+    rng = np.random.default_rng(0)
+    pairs, labels = draw_pairs(pos, neg, 1000, 0.0, rng)  # 0: the balanced draw
+    assert labels.sum() == 500
+    shares = [draw_pairs(pos, neg, 1000, 1.0, np.random.default_rng(k))[1].mean() for k in range(20)]
+    assert 0.005 < np.mean(shares) < 0.015  # 1: the data's own balance
+    pairs, labels = draw_pairs(pos, neg, 1000, 0.5, rng)  # half and half: about 250 + 5 positives
+    assert pairs.shape == (1000, 2, 3) and 250 <= labels.sum() <= 275
+    assert np.all(pairs[labels == 1] == 1) and np.all(pairs[labels == 0] == 0)  # labels follow the pairs
+
+
+def test_every_pair_when_pairs_per_volume_is_none(scenes):
+    files = scene_files(scenes)
+    ds = SceneVolumes(files[:1], None)
+    n = scene_volume_keys(files[0])[-1]
+    _, pos, neg, _ = read_scene_volume(files[0], n)
+    s = ds[len(ds) - 1]
+    assert s["pairs"].shape == (len(pos) + len(neg), 2, 3) and int(s["labels"].sum()) == len(pos)
 
 
 def test_augmentation_moves_volume_and_pairs_together():

@@ -4,7 +4,8 @@ import math
 import numpy as np
 import torch
 
-from cpn_train.metrics import average_precision, bce_with_logits, binary_metrics, json_safe, plot_curves
+from cpn_train.metrics import (average_precision, balanced_resample, bce_with_logits, binary_metrics, json_safe,
+                               natural_and_balanced, plot_curves)
 
 
 def test_average_precision_known_answers():
@@ -34,6 +35,19 @@ def test_binary_metrics_known_answer_and_bce_matches_torch():
     assert math.isclose(m["ap"], (1 + 1 + 3 / 4) / 3)  # positives at ranks 1, 2 and 4
     assert np.all(np.isfinite(bce_with_logits(np.array([-800.0, 800.0]), np.array([1, 0]))))
     assert json_safe({"a": float("nan"), "b": 1.0}) == {"a": None, "b": 1.0}
+
+
+def test_natural_and_balanced_metrics():
+    # 2 positives among 10: at the natural balance the top-ranked negative costs more precision
+    logits = np.array([5.0, 4.0, 3.0, -1, -2, -3, -4, -5, -6, -7])
+    labels = np.array([1, 0, 1, 0, 0, 0, 0, 0, 0, 0])
+    m = natural_and_balanced(logits, labels)
+    assert math.isclose(m["ap"], (1 + 2 / 3) / 2) and math.isclose(m["positive_share"], 0.2)
+    assert math.isclose(m["accuracy"], 0.9)
+    idx = balanced_resample(labels)
+    assert sorted(labels[idx]) == [0, 0, 1, 1] and len(set(idx)) == 4
+    assert m["balanced_ap"] >= m["ap"] and m["balanced_accuracy"] in (0.75, 1.0)
+    assert np.array_equal(balanced_resample(labels), idx)  # deterministic
 
 
 def test_plot_curves_writes_a_png(tmp_path):

@@ -22,7 +22,8 @@ from cpn_train.train import train
 from tests.train.train_fixtures import SHAPE, TINY_MODEL, VOXEL, tiny_config, write_scenes
 
 METRIC_KEYS = {"epoch", "train_loss", "train_accuracy", "val_loss", "val_accuracy", "val_precision", "val_recall",
-               "val_ap", "lr", "samples_per_s", "seconds"}
+               "val_ap", "val_balanced_loss", "val_balanced_accuracy", "val_balanced_precision", "val_balanced_recall",
+               "val_balanced_ap", "val_positive_share", "lr", "samples_per_s", "seconds"}
 
 
 def _rows(run: Path) -> list[dict]:

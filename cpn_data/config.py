@@ -213,9 +213,10 @@ class TrainConfig:
     lr: float = 5e-4  # Adam learning rate
     weight_decay: float = 5e-4  # Adam (L2) weight decay
     lr_decay: float = 0.95  # exponential learning-rate decay per epoch
-    pairs_per_volume: int = 512  # pairs per sample, half positives and half negatives where the scene has both
+    pairs_per_volume: int = 2048  # pairs per sample (the paper: 512); 4x costs no more time on a CPU
     pos_weight: float = 1.0  # BCE weight of positives (class weighting)
-    natural_fraction: float = 0.0  # share of each volume's pairs drawn from all its pairs at the data's class balance (the rest half and half)
+    natural_fraction: float = 0.5  # share of each volume's pairs drawn from all its pairs at the data's class balance
+    # (the rest half positive, half negative); 0 is the paper's balanced draw
     val_fraction: float = 0.1  # share of scenes held out for validation (split by scene, at least one)
     augment: bool = True  # random 90-degree turns about z (square xy grid) and x/y flips
     num_workers: int = 0  # DataLoader worker processes

@@ -56,6 +56,12 @@ def _procedural(cfg, numbers) -> list[ObjectSpec]:
     return specs
 
 
+def held_out_names(names) -> list[str]:
+    """The names among ``names`` that belong to ``procedural-test``, the set kept out of training."""
+    test = {f"procedural_{k:03d}" for k in PROCEDURAL_TEST}
+    return sorted({n for n in names if n in test})
+
+
 def resolve_objects(cfg, spec: str) -> list[ObjectSpec]:
     """The objects of a set name or folder, in a fixed order (item k is the k-th)."""
     if spec == "primitives":

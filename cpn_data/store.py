@@ -284,6 +284,13 @@ def read_scene(path: Path, depth: bool = False) -> SceneData:
         )
 
 
+def scene_object_names(path: Path) -> list[str]:
+    """The names of the objects in a scene file (without reading its volumes)."""
+    with _open(path, "scene") as f:
+        _check_scene_version(f, path)
+        return [n.decode() if isinstance(n, bytes) else str(n) for n in f["objects/names"][()]]
+
+
 def scene_volume_keys(path: Path) -> list[int]:
     """View counts n of the ``tsdf/<n>`` volumes in a scene file, ascending."""
     with _open(path, "scene") as f:

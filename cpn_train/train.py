@@ -32,7 +32,8 @@ from tqdm import tqdm
 from cpn_data.batch import write_text_atomic
 from cpn_data.config import Config, TsdfConfig, config_from_dict, settings_diff
 from cpn_data.errors import ConfigError, CpnError, InputError
-from cpn_data.store import read_scene
+from cpn_data.objects import held_out_names
+from cpn_data.store import read_scene, scene_object_names
 from cpn_train.checkpoint import load_checkpoint, load_weights, model_config, save_checkpoint, unwrap
 from cpn_train.dataset import SceneVolumes, scene_files, split_scenes
 from cpn_train.metrics import json_safe, natural_and_balanced, plot_curves
@@ -242,6 +243,10 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
             if not val_files:
                 tqdm.write(f"note: {len(files)} scene(s), none held out: validating on the training scenes",
                            file=sys.stderr)
+            leaked = [f for f in files if held_out_names(scene_object_names(f))]
+            if leaked:
+                tqdm.write(f"warning: {len(leaked)} scene(s) hold procedural-test objects, the set the figures "
+                           f"are reported on (first: {leaked[0]}); keep them out of training", file=sys.stderr)
         metrics = rows[-1] if rows else {}
 
         for epoch in range(start, tc.epochs):

@@ -199,3 +199,23 @@ def test_a_damaged_scene_is_named(tmp_path, tiny_toml):
                                    "--config", str(tiny_toml), "--device", "cpu"])
     assert res.exit_code == 2 and "Traceback" not in res.output, res.output
     assert "scene_00" in res.output and ".h5: damaged scene file (Can't synchronously read data" in res.output
+
+
+def test_training_on_held_out_objects_is_warned(tmp_path, capsys):
+    import numpy as np
+
+    from cpn_data.objects import held_out_names
+    from cpn_data.store import scene_object_names, write_scene
+    from tests.train.train_fixtures import make_scene
+
+    assert held_out_names(["procedural_899", "procedural_950", "box0", "procedural_950"]) == ["procedural_950"]
+    data = tmp_path / "data"
+    write_scenes(data, 2)
+    train(tiny_config(epochs=1), data, tmp_path / "clean_run", device="cpu")
+    assert "procedural-test" not in capsys.readouterr().err
+    leaked = data / "scenes" / "scene_002.h5"
+    write_scene(leaked, dataclasses.replace(make_scene(np.random.default_rng(2)), names=["procedural_950", "box1"]))
+    assert scene_object_names(leaked) == ["procedural_950", "box1"]
+    train(tiny_config(epochs=1), data, tmp_path / "run", device="cpu")
+    err = capsys.readouterr().err
+    assert "warning: 1 scene(s) hold procedural-test objects" in err and "scene_002.h5" in err

@@ -3,7 +3,7 @@
     .venv/bin/python bench/bench_model.py [--repeats 5] [--train-steps 3] [--profiles default paper]
 
 For each profile (configs/<name>.toml) on the profile's TSDF grid (128 x 128 x
-96) with ``train.pairs_per_volume`` pairs (512): the median and best wall-clock
+96) with ``train.pairs_per_volume`` pairs (2048 default, 512 paper): the median and best wall-clock
 ms of one forward of one volume on the CPU with torch's default thread count
 and with one thread, and the CPU time of the one-thread forward (a figure that
 other jobs on the machine hardly disturb; the load average is printed beside

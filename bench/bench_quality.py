@@ -12,7 +12,9 @@ Usage: python bench/bench_quality.py --data OUT [--data OUT2 ...] --checkpoint R
        [--split val|all] [--markdown]
 Prints one JSON object: all pairs, and per view count (tsdf/<n>) and per object
 count; ``--split all`` scores every scene (scenes of held-out objects, say
-procedural-test), ``--markdown`` also prints the table to stderr.
+procedural-test), ``--split val`` the validation scenes of ``cpn train``'s split
+(give the same ``--data`` folders as the training run), ``--markdown`` also
+prints the table to stderr.
 """
 from __future__ import annotations
 
@@ -28,8 +30,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpn_data.config import load_config  # noqa: E402
-from cpn_data.store import read_scene, read_scene_volume, scene_volume_keys  # noqa: E402
+from cpn_data.store import read_scene_volume, scene_object_names, scene_volume_keys  # noqa: E402
 from cpn_data.tsdf import gaussian_smooth  # noqa: E402
+from cpn_eval.detect import DEFAULT_CHECKPOINT  # noqa: E402
 from cpn_eval.volume import Sampler  # noqa: E402
 from cpn_train.checkpoint import load_model  # noqa: E402
 from cpn_train.dataset import scene_files, split_scenes  # noqa: E402
@@ -86,15 +89,16 @@ def markdown(result: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", required=True, type=Path, action="append",
-                    help="scene folder (make-scenes' OUT); repeat to join several")
-    ap.add_argument("--checkpoint", required=True, type=Path)
+    ap.add_argument("--data", type=Path, action="append",
+                    help="scene folder (make-scenes' OUT); repeat to join several (default: out/demo, make demo's)")
+    ap.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
     ap.add_argument("--config", type=Path, default=None)
     ap.add_argument("--split", choices=("val", "all"), default="val",
                     help="val: the validation scenes of `cpn train`'s split; all: every scene (held-out objects)")
     ap.add_argument("--max-scenes", type=int, default=None)
     ap.add_argument("--markdown", action="store_true", help="also print the table to stderr")
     args = ap.parse_args()
+    args.data = args.data or [Path(__file__).resolve().parent.parent / "out" / "demo"]
     cfg = load_config(args.config)
     torch.set_num_threads(2)
     model, meta = load_model(args.checkpoint)
@@ -103,7 +107,7 @@ def main() -> None:
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
     cpn, anti, labels, views, objects = [], [], [], [], []
     for path in scenes:
-        num_objects = read_scene(path).num_objects
+        num_objects = len(scene_object_names(path))
         for n in scene_volume_keys(path):
             tsdf, pos, neg, _ = read_scene_volume(path, n)
             pairs = np.concatenate([pos, neg])

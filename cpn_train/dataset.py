@@ -23,12 +23,19 @@ from cpn_data.store import read_scene_volume, scene_volume_keys
 def scene_files(data: Path | list[Path]) -> list[Path]:
     """The scene files of ``data``: DIR/scenes/*.h5, or DIR/*.h5 when DIR is the scenes folder itself.
 
-    ``data`` may be a list of such folders (say one per object set or scene mode); their files are joined.
+    ``data`` may be a list of such folders (say one per object set or scene mode); their files are joined,
+    each file once.
     """
     if isinstance(data, (list, tuple)):
         if not data:
             raise InputError("no data folder given")
-        return [f for d in data for f in scene_files(d)]
+        files, seen = [], set()
+        for d in data:
+            for f in scene_files(d):
+                if f.resolve() not in seen:  # a folder given twice (or as OUT and OUT/scenes) counts once
+                    seen.add(f.resolve())
+                    files.append(f)
+        return files
     data = Path(data)
     if not data.is_dir():
         raise InputError(f"{data}: data folder not found")

@@ -114,39 +114,56 @@ def evaluate(model: CPN, loader: DataLoader, device: torch.device, amp_dtype, po
     """Validation metrics of ``model`` over ``loader`` (every labelled pair of each volume), gathered over
     all processes: the plain keys at the data's class balance, ``balanced_*`` on a balanced resample."""
     model.eval()
-    logits, labels = [], []
+    volumes = []  # (sample index, logits, labels) per volume: sorted below, so any process count gives one order
     for batch in loader:
         with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
             out = model(batch["tsdf"].to(device, non_blocking=True), batch["pairs"].to(device, non_blocking=True))
-        logits.append(out.float().cpu().numpy().ravel())
-        labels.append(batch["labels"].numpy().ravel())
-    part = (np.concatenate(logits) if logits else np.zeros(0), np.concatenate(labels) if labels else np.zeros(0))
-    parts = [part]
+        for i, index in enumerate(batch["index"].tolist()):
+            volumes.append((index, out[i].float().cpu().numpy(), batch["labels"][i].numpy()))
     if dist.is_initialized():
         parts = [None] * dist.get_world_size()
-        dist.all_gather_object(parts, part)
-    return natural_and_balanced(np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
-                                pos_weight)
+        dist.all_gather_object(parts, volumes)
+        volumes = [v for part in parts for v in part]
+    volumes.sort(key=lambda v: v[0])
+    logits = np.concatenate([v[1] for v in volumes]) if volumes else np.zeros(0)
+    labels = np.concatenate([v[2] for v in volumes]) if volumes else np.zeros(0)
+    return natural_and_balanced(logits, labels, pos_weight)
 
+
+# What best.pt is chosen by: validation AP over every labelled pair (the data's own class balance).
+BEST_METRIC = "val_ap_all_pairs"
 
 # Settings a resumed run may change: the total epochs, and DataLoader processes (they do not change the result).
 RESUMABLE = ("train.epochs", "train.num_workers")
 
 
-def _resume_state(last_path: Path, cfg: Config) -> dict:
-    """last.pt of a run to continue; InputError if it holds no training state or other settings."""
+def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
+    """last.pt of a run to continue; InputError if it holds no training state, other settings or other
+    scene files (``data``: :func:`data_digest` of the files given now)."""
     state = load_checkpoint(last_path)
     if "train_state" not in state:
         raise InputError(f"{last_path}: holds a model but no training state (a best.pt or a shipped model copied "
                          f"there?), so --resume cannot continue it; to fine-tune a model, start a new --run "
                          f"with --init PT")
-    stored = {"model": state["config"]["model"], "train": state["train_state"].get("train_config", {})}
+    stored = {"model": state["config"]["model"], "train": dict(state["train_state"].get("train_config", {}))}
+    stored["train"].setdefault("natural_fraction", 0.0)  # runs from before the setting drew balanced pairs
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
                          ignore=RESUMABLE)
     if diff:
         raise ConfigError(f"{last_path}: the run was made with other settings: {'; '.join(diff)}; resume it with "
                           f"its own settings (RUN/config.json) or start a new --run")
+    stored_data = state["train_state"].get("data")
+    if stored_data is not None and stored_data != data:
+        raise ConfigError(f"{last_path}: the run was trained on other scene files ({stored_data['scenes']} scenes "
+                          f"then, {data['scenes']} now); resume it with the same --data or start a new --run")
     return state
+
+
+def data_digest(files: list[Path]) -> dict:
+    """{"scenes": count, "sha256": digest of the sorted file names}: which scenes a run trains on
+    (names, not paths, so a moved data folder still resumes)."""
+    names = sorted(f"{f.parent.parent.name if f.parent.name == 'scenes' else f.parent.name}/{f.name}" for f in files)
+    return {"scenes": len(names), "sha256": hashlib.sha256("\n".join(names).encode()).hexdigest()}
 
 
 def _init_state(init: Path, tsdf_cfg: TsdfConfig) -> dict:
@@ -189,6 +206,8 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
     train_set = SceneVolumes(train_files, tc.pairs_per_volume, tc.augment, tc.seed, tsdf_cfg.shape,
                              tc.natural_fraction)
     val_set = SceneVolumes(val_files or train_files, None, False, tc.seed, tsdf_cfg.shape)  # every pair
+    leaked = [f for f in files if held_out_names(scene_object_names(f))]
+    digest = data_digest(files)
 
     # processes: torchrun sets WORLD_SIZE, RANK and LOCAL_RANK
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -203,7 +222,7 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
     main = rank == 0
     try:
         # model, optimizer, schedule; a resumed run takes all of them from last.pt
-        state = _resume_state(last_path, cfg) if resume and last_path.exists() else None
+        state = _resume_state(last_path, cfg, digest) if resume and last_path.exists() else None
         start_from = state or (_init_state(Path(init), tsdf_cfg) if init is not None else None)
         model_cfg = model_config(start_from, init or last_path)[0] if start_from else cfg.model
         torch.manual_seed(tc.seed)
@@ -223,7 +242,9 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
             scheduler.load_state_dict(ts["scheduler"])
             scaler.load_state_dict(ts["scaler"])
             _set_rng_state(ts["rng"])
-            start, best = int(state["epoch"]), float(ts["best"])
+            start = int(state["epoch"])
+            # a run from before validation scored every pair kept a balanced AP as its best: start afresh
+            best = float(ts["best"]) if ts.get("best_metric") == BEST_METRIC else -float("inf")
             if metrics_path.exists():
                 rows = [r for r in _metric_rows(metrics_path) if r["epoch"] <= start]
         net = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None) \
@@ -243,7 +264,6 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
             if not val_files:
                 tqdm.write(f"note: {len(files)} scene(s), none held out: validating on the training scenes",
                            file=sys.stderr)
-            leaked = [f for f in files if held_out_names(scene_object_names(f))]
             if leaked:
                 tqdm.write(f"warning: {len(leaked)} scene(s) hold procedural-test objects, the set the figures "
                            f"are reported on (first: {leaked[0]}); keep them out of training", file=sys.stderr)
@@ -295,6 +315,7 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
                     save_checkpoint(best_path, net, tsdf_cfg, epoch + 1, metrics)
                 train_state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                                "scaler": scaler.state_dict(), "rng": _rng_state(), "best": best,
+                               "best_metric": BEST_METRIC, "data": digest,
                                "train_config": dataclasses.asdict(tc)}
                 save_checkpoint(last_path, net, tsdf_cfg, epoch + 1, metrics, train_state)
                 rows.append(metrics)

@@ -34,6 +34,7 @@ def test_scene_files_joins_several_folders(scenes, tmp_path):
     assert split_scenes(list(reversed(files)), 0.5) == (train, val)
     with pytest.raises(InputError, match="missing: data folder not found"):
         scene_files([scenes, tmp_path / "missing"])
+    assert scene_files([scenes, scenes / "scenes", scenes]) == scene_files(scenes)  # each file once
 
 
 def test_split_is_by_scene_deterministic_and_disjoint(tmp_path):

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from cli import app
 from cpn_data.config import PROJECT_ROOT, TsdfConfig, load_config
-from cpn_data.errors import CpnError, InputError
+from cpn_data.errors import ConfigError, CpnError, InputError
 from cpn_train.checkpoint import load_checkpoint, load_model, save_checkpoint
 from cpn_train.dataset import SceneVolumes, scene_files
 from cpn_train.model import CPN
@@ -176,6 +176,11 @@ def test_resume_refuses_other_settings_and_mismatched_weights(scenes, tiny_toml,
     res = CliRunner().invoke(app, ["train", "--data", str(scenes), "--run", str(run), "--resume", "--epochs", "2",
                                    "--config", str(other), "--device", "cpu"])
     assert res.exit_code == 2 and "other settings: train.batch_size (2 before, 3 now)" in res.output
+    # other scene files: a folder added to --data
+    extra = tmp_path / "extra"
+    write_scenes(extra, 1, seed=9)
+    with pytest.raises(ConfigError, match=r"last.pt: the run was trained on other scene files \(4 scenes then, 5 now\)"):
+        train(tiny_config(epochs=2), [scenes, extra], run, resume=True, device="cpu")
     # stored model settings that do not fit the stored weights: the file and the tensor are named
     last = run / "checkpoints" / "last.pt"
     state = torch.load(last, weights_only=True)
@@ -186,6 +191,22 @@ def test_resume_refuses_other_settings_and_mismatched_weights(scenes, tiny_toml,
     with pytest.raises(InputError, match=r"last.pt: weights do not match the stored model settings "
                                          r"\(size mismatch for mlp\.1\."):
         train(cfg, scenes, run, resume=True, device="cpu")
+
+
+def test_a_run_from_before_natural_fraction_resumes(scenes, tmp_path):
+    run = tmp_path / "run"
+    train(tiny_config(epochs=1), scenes, run, device="cpu")
+    # a run from before train.natural_fraction existed resumes (it drew balanced pairs: 0) and picks its best afresh
+    last = run / "checkpoints" / "last.pt"
+    state = torch.load(last, weights_only=True)
+    del state["train_state"]["train_config"]["natural_fraction"], state["train_state"]["best_metric"]
+    state["train_state"]["best"] = 2.0  # an AP no run can beat
+    torch.save(state, last)
+    old = dataclasses.replace(tiny_config(epochs=2), train=dataclasses.replace(tiny_config(epochs=2).train,
+                                                                               natural_fraction=0.0))
+    best_before = (run / "checkpoints" / "best.pt").stat().st_mtime_ns
+    train(old, scenes, run, resume=True, device="cpu")
+    assert (run / "checkpoints" / "best.pt").stat().st_mtime_ns != best_before  # epoch 2 became the best
 
 
 def test_a_damaged_scene_is_named(tmp_path, tiny_toml):

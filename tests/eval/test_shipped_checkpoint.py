@@ -15,11 +15,13 @@ def test_shipped_checkpoint_matches_default_profile():
     assert meta["tsdf_config"].shape == cfg.tsdf.shape
     assert meta["tsdf_config"].voxel_size == cfg.tsdf.voxel_size
     assert meta["tsdf_config"].truncation == cfg.tsdf.truncation
-    assert meta["metrics"]["val_ap"] > 0.9
+    # validation over every labelled pair of its held-out scenes: AP at the data's own class balance
+    # (about 6 % positive; chance is 0.06) and on a balanced resample
+    assert meta["metrics"]["val_ap"] > 0.7 and meta["metrics"]["val_balanced_ap"] > 0.95
 
 
 def test_shipped_checkpoint_scores_a_cube_sensibly():
-    """Trained on fused scenes of the primitives; an analytic 4 cm cube on the table is new to it."""
+    """Trained on fused scenes of procedural objects and primitives; an analytic 4 cm cube is new to it."""
     model, _ = load_model(DEFAULT_CHECKPOINT)
     vol = cube_on_table(0.04, view="top")
     c = np.array([0.192, 0.192, 0.02])  # the cube's centre

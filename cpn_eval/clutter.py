@@ -290,7 +290,9 @@ def _write_record(item: Item, job: EvalJob, folder: str, fn) -> dict:
     return {k: record[k] for k in keys if k in record} | {"attempts": len(record.get("attempts", record.get("trials", [])))}
 
 
-SETTINGS_FREE = ("config.eval.rounds", "config.eval.png_attempts")  # may change between runs into one OUT
+# may change between runs into one OUT: the round count, the PNGs, and the training settings (a checkpoint
+# carries its own network; [train] never reaches an evaluation)
+SETTINGS_FREE = ("config.eval.rounds", "config.eval.png_attempts", "config.train")
 
 
 def _check_settings(out: Path, folder: str, settings: dict, overwrite: bool) -> None:

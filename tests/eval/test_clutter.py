@@ -96,6 +96,10 @@ def test_other_settings_into_the_same_out_are_refused(objects, full_run, tmp_pat
 
     out = tmp_path / "copy"
     shutil.copytree(full_run[0], out)
+    # training settings never reach an evaluation: the finished rounds are reused, not refused
+    before = read_records(out / "rounds")
+    evaluate(override(_cfg(), **{"train.pairs_per_volume": 64}), str(objects), out, scorer="antipodal")
+    assert read_records(out / "rounds") == before
     with pytest.raises(InputError, match="other settings: scorer"):
         evaluate(_cfg(), str(objects), out, scorer="random")
     evaluate(_cfg(rounds=1), str(objects), out, scorer="random", overwrite=True)

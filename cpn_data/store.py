@@ -273,7 +273,7 @@ def read_scene(path: Path, depth: bool = False) -> SceneData:
             num_objects=int(f.attrs["num_objects"]),
             tsdf={int(k): f["tsdf"][k][()].astype(np.float32) for k in f["tsdf"]},
             tsdf_clean=f["tsdf_clean"][()].astype(np.float32),
-            names=[n.decode() if isinstance(n, bytes) else str(n) for n in f["objects/names"][()]],
+            names=_names(f),
             poses=f["objects/poses"][()], scales=f["objects/scales"][()],
             pos=f["pairs/pos"][()], neg=f["pairs/neg"][()],
             intrinsics=f["cameras/intrinsics"][()], extrinsics=f["cameras/extrinsics"][()],
@@ -284,11 +284,15 @@ def read_scene(path: Path, depth: bool = False) -> SceneData:
         )
 
 
+def _names(f) -> list[str]:
+    return [n.decode() if isinstance(n, bytes) else str(n) for n in f["objects/names"][()]]
+
+
 def scene_object_names(path: Path) -> list[str]:
     """The names of the objects in a scene file (without reading its volumes)."""
     with _open(path, "scene") as f:
         _check_scene_version(f, path)
-        return [n.decode() if isinstance(n, bytes) else str(n) for n in f["objects/names"][()]]
+        return _names(f)
 
 
 def scene_volume_keys(path: Path) -> list[int]:

@@ -11,7 +11,9 @@ with ``--markdown``.
 
 Suites: ``hand`` (VGN protocol: pile and packed, 5 objects, cpn / antipodal /
 random, clean depth), ``hand-noise`` (the same with Kinect noise), ``arm``
-(closed loop, pile, 5 and 10 objects, cpn / antipodal, Kinect noise).
+(closed loop, pile, 5 and 10 objects, cpn / antipodal, Kinect noise), ``arm-clean``
+(5 objects, clean depth), ``table`` (the README's table: hand pile and packed
+and arm pile, 5 objects, noise off and on, cpn / antipodal / random).
 """
 from __future__ import annotations
 
@@ -33,6 +35,9 @@ SUITES = {
     "hand-noise": [("hand", mode, 5, scorer, True) for mode in ("pile", "packed") for scorer in ("cpn", "antipodal")],
     "arm": [("arm", "pile", n, scorer, True) for n in (5, 10) for scorer in ("cpn", "antipodal")],
     "arm-clean": [("arm", "pile", n, scorer, False) for n in (5,) for scorer in ("cpn", "antipodal")],
+    # the README's table: hand pile and packed, arm pile, 5 objects, noise off and on, every scorer
+    "table": [(robot, mode, 5, scorer, noisy) for robot, mode in (("hand", "pile"), ("hand", "packed"), ("arm", "pile"))
+              for noisy in (False, True) for scorer in ("cpn", "antipodal", "random")],
 }
 
 

@@ -302,7 +302,7 @@ class EvalConfig:
     png_attempts: int = 3  # PNGs of the first attempts of each round file (scene, TSDF surface, grasp)
     # physics of grasping (README: why these values)
     finger_friction: float = 1.5  # lateral friction of the finger pads
-    finger_force: float = 40.0  # N per finger, position control
+    finger_force: float = 20.0  # N per finger, position control: the finger joints' rated effort (panda.urdf)
     finger_speed: float = 0.1  # m/s per finger while opening/closing
     close_time: float = 0.5  # s allowed for the fingers to close on the object
     pregrasp_distance: float = 0.05  # the pre-grasp is this far back along the approach (m)

@@ -55,7 +55,8 @@ def test_hand_detects_grasps_and_lifts_the_cube(cube_set, tmp_path):
     grasp, outcome, result, _ = clutter._attempt_hand(job, world, clutter.detector_for(job, 0), np.random.default_rng(0))
     assert grasp is not None and abs(grasp.width - CUBE) < 0.006
     assert outcome.success and outcome.reason == "success" and outcome.held == cube.name
-    assert 0.3 * CUBE < outcome.opening < CUBE + 0.002  # fingers on the cube, not closed
+    # fingers on the cube, not closed (the cube may turn about the closing axis as it is lifted)
+    assert 0.3 * CUBE < outcome.opening < np.sqrt(2) * CUBE
     assert not world.bodies  # the held cube is removed
     assert z0 > 0.015
 
@@ -64,7 +65,7 @@ def test_hand_grasp_beside_the_cube_slips(cube_set, tmp_path):
     cfg = _cfg("hand")
     world, cube = _world(cfg, cube_set, tmp_path)
     R = _top_down(cube).pose[:3, :3]
-    outcome = grasping.execute_hand(world, _top_down(cube, offset=0.03 * R[:, 0]), cfg)
+    outcome = grasping.execute_hand(world, _top_down(cube, offset=0.035 * R[:, 0]), cfg)  # fingers clear of it
     assert not outcome.success and outcome.reason == "slipped"
     assert world.bodies  # the cube stays
 
@@ -96,7 +97,7 @@ def test_arm_grasps_beside_and_into_the_table_fail(cube_set, tmp_path):
     world, cube = _world(cfg, cube_set, tmp_path)
     arm, home = clutter.add_arm(world, cfg)
     R = _top_down(cube).pose[:3, :3]
-    outcome = grasping.grasp_with_arm(grasping.ArmMotion(world, arm, cfg), _top_down(cube, 0.03 * R[:, 0]), cfg)
+    outcome = grasping.grasp_with_arm(grasping.ArmMotion(world, arm, cfg), _top_down(cube, 0.035 * R[:, 0]), cfg)
     assert outcome.reason == "slipped"
     arm.set_q(home)
     g = _top_down(cube, offset=[0.0, 0.1, 0.0])
@@ -112,3 +113,16 @@ def test_pregrasp_and_retreat_poses():
     assert np.allclose(grasping.retreat_pose(T, 0.1, 60.0)[:3, 3], [0.1, 0.2, 0.15])
     side = make_transform(np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]), [0.1, 0.2, 0.05])
     assert np.allclose(grasping.retreat_pose(side, 0.1, 60.0)[:3, 3], [0.1, 0.2, 0.15])  # side grasp: lift up
+
+
+def test_fingers_close_with_the_rated_effort_of_the_urdf():
+    # More than the rated effort squeezes light objects out from between PyBullet's rigid pads
+    # (README "Physics settings"); the default is the finger joints' limit in panda.urdf.
+    import xml.etree.ElementTree as ET
+
+    from cpn_data.gripper import panda_urdf
+
+    root = ET.parse(panda_urdf()).getroot()
+    efforts = {float(j.find("limit").get("effort")) for j in root.findall("joint")
+               if j.get("name", "").startswith("panda_finger_joint")}
+    assert efforts == {load_config().eval.finger_force}

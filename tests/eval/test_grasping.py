@@ -1,11 +1,13 @@
 """Grasp execution in simulation: a 0.04 m cube alone, with the floating hand (VGN) and the arm."""
 import dataclasses
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
 
 from cpn_data.config import load_config, override
 from cpn_data.geometry import make_transform, matrix_to_quat
+from cpn_data.gripper import panda_urdf
 from cpn_data.objects import resolve_objects
 from cpn_eval import clutter, clutter_scene, grasping
 from cpn_eval.closed_loop import closed_loop_attempt
@@ -118,10 +120,6 @@ def test_pregrasp_and_retreat_poses():
 def test_fingers_close_with_the_rated_effort_of_the_urdf():
     # More than the rated effort squeezes light objects out from between PyBullet's rigid pads
     # (README "Physics settings"); the default is the finger joints' limit in panda.urdf.
-    import xml.etree.ElementTree as ET
-
-    from cpn_data.gripper import panda_urdf
-
     root = ET.parse(panda_urdf()).getroot()
     efforts = {float(j.find("limit").get("effort")) for j in root.findall("joint")
                if j.get("name", "").startswith("panda_finger_joint")}

@@ -342,6 +342,9 @@ class EvalConfig:
     move_timeout: float = 4.0  # simulated seconds allowed to reach one target
     attempt_timeout: float = 15.0  # simulated seconds allowed for one attempt
     joint_margin: float = 0.01  # a joint closer than this to its limit (rad) ends the attempt
+    reach_check: bool = True  # take the best grasp whose pre-grasp and grasp the arm reaches clear of the cell
+    reach_clearance: float = 0.005  # ... with every arm link and the palm this far (m) from the table and tray
+    reach_candidates: int = 10  # ... among this many best grasps (none reachable: no grasp)
 
     def __post_init__(self):
         if self.mode not in ("pile", "packed", "stacked"):
@@ -356,9 +359,9 @@ class EvalConfig:
                   "hand_force", "arm_reach", "home_height", "camera_width", "camera_height", "camera_fov",
                   "render_rate", "plan_rate", "control_rate", "gain", "damping", "max_speed",
                   "max_angular_speed", "search_radius", "min_height", "tolerance", "angle_tolerance", "move_timeout",
-                  "attempt_timeout")
+                  "attempt_timeout", "reach_candidates")
         _nonnegative(self, "eval", "png_attempts", "nullspace_gain", "pregrasp_distance", "success_opening", "hand_polar",
-                     "camera_min_depth", "joint_margin")
+                     "camera_min_depth", "joint_margin", "reach_clearance")
         if self.max_width > 0.08 + 1e-9:
             raise ConfigError(f"eval.max_width must be at most the Panda's 0.08 m, got {self.max_width!r}")
         for key in ("pile_scale", "packed_scale"):

@@ -13,6 +13,8 @@ the camera's optical axis on the centre of the workspace floor (so every
 frame adds views of the scene). Below that height the target becomes the
 full pre-grasp pose of the current best grasp, planning stops, and the grasp
 is executed as in open loop: straight approach with r = 0, close, lift.
+The grasp followed is the best one the arm can reach clear of the table and
+the tray (:mod:`cpn_eval.reach`); a plan with none counts as one without grasps.
 
 The wrist camera sits at ``eval.camera_offset`` in the hand frame with its
 optical axis along the approach (a RealSense on the hand in the paper);
@@ -32,6 +34,7 @@ from cpn_eval import clutter_scene
 from cpn_eval.controller import pointing_rotation
 from cpn_eval.grasping import ArmMotion, Outcome, grasp_with_arm, pregrasp_pose
 from cpn_eval.panda import T_TCP_HAND
+from cpn_eval.reach import first_reachable
 from cpn_eval.volume import Volume
 
 # Camera axes in the hand frame (OpenCV: x right, y down, z forward = the hand's approach axis).
@@ -59,9 +62,9 @@ class _Loop:
         self.centre = clutter_scene.grid_centre(self.cfg)
         self.home = home_pose(self.cfg)
         self.best, self.result, self.planning = None, None, True
-        self.frames = self.plans = self.empty_plans = 0
+        self.frames = self.plans = self.empty_plans = self.unreachable = 0
         self.next_render = self.next_plan = 0.0
-        self.ms = {"observe": 0.0, "detect": 0.0}
+        self.ms = {"observe": 0.0, "detect": 0.0, "reach": 0.0}
 
     def on_period(self, motion: ArmMotion) -> None:
         if motion.clock >= self.next_render:
@@ -87,10 +90,17 @@ class _Loop:
         self.result = self._detect(self.detector, Volume.from_tsdf(self.fusion), self.world)
         self.ms["detect"] += self.result.timings_ms["total"]
         self.plans += 1
-        if self.result.grasps:
-            self.best = self.result.grasps[0]
+        t = time.perf_counter()
+        index, unreachable = first_reachable(self.arm, self.world, self.result.grasps, self.e)
+        self.ms["reach"] += 1e3 * (time.perf_counter() - t)
+        self.unreachable += len(unreachable)
+        if index is not None:
+            self.best = self.result.grasps[index]
         else:
             self.empty_plans += 1
+
+    def timing(self, **extra) -> dict:
+        return dict(self.ms, frames=self.frames, plans=self.plans, unreachable=self.unreachable, **extra)
 
     def observe_target(self, clock: float) -> np.ndarray:
         """Position: the best pre-grasp (before any grasp, a circle of radius ``eval.search_radius``
@@ -116,21 +126,21 @@ def closed_loop_attempt(job, world, arm, detector, rng) -> tuple:
     while True:
         searched = motion.clock * e.max_speed > e.search_radius * (1.0 + 2.0 * np.pi)  # one full circle
         if loop.best is None and searched and loop.empty_plans >= NO_GRASP_AFTER:
-            return None, Outcome(False, "no_grasp"), loop.result, dict(loop.ms, frames=loop.frames)
+            return None, Outcome(False, "no_grasp"), loop.result, loop.timing()
         if motion.clock > e.attempt_timeout:
-            return loop.best, Outcome(False, "timeout"), loop.result, dict(loop.ms, frames=loop.frames)
+            return loop.best, Outcome(False, "timeout"), loop.result, loop.timing()
         if loop.best is not None and arm.tcp_pose()[2, 3] < e.min_height:
             break
         target = loop.observe_target(motion.clock)
         reason = motion.period_step(target) or motion.contact_reason(objects_allowed=False)
         if reason is not None:
             detail = motion.failure_detail(reason)
-            return loop.best, Outcome(False, reason, detail=detail), loop.result, dict(loop.ms, frames=loop.frames)
+            return loop.best, Outcome(False, reason, detail=detail), loop.result, loop.timing()
         if loop.best is not None and np.linalg.norm(target[:3, 3] - arm.tcp_pose()[:3, 3]) < 0.01:
             break  # at the pre-grasp position while still above min_height (a tall object)
     loop.planning = False
     motion.on_period = None  # committed: no more frames or plans
     grasp = loop.best
     outcome = grasp_with_arm(motion, grasp, job.cfg, to_pregrasp=True)
-    timing = dict(loop.ms, frames=loop.frames, plans=loop.plans, sim_seconds=round(motion.clock, 2))
+    timing = loop.timing(sim_seconds=round(motion.clock, 2))
     return grasp, outcome, loop.result, timing

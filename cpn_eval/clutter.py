@@ -11,7 +11,8 @@ attempts). Each attempt observes the scene, detects, executes the best grasp:
 - ``--robot arm``: the closed loop of :mod:`cpn_eval.closed_loop` (wrist
   camera, re-planning on the way down); ``--open-loop`` fuses the make-scenes
   views (``scene.views`` on the spherical cap) first, plans once, and moves
-  the arm there.
+  the arm there. Either way the arm takes the best grasp it can reach clear of
+  the table and tray (:mod:`cpn_eval.reach`).
 
 Round k uses ``numpy.random.default_rng([seed, k])`` and is written to
 ``OUT/rounds/round_<k>.json`` when complete, so a run resumes at the next
@@ -42,6 +43,7 @@ from cpn_eval import clutter_scene, eval_metrics
 from cpn_eval.contacts import observed_faces
 from cpn_eval.detector import GraspDetector
 from cpn_eval.grasping import ArmMotion, Outcome, execute_hand, grasp_with_arm
+from cpn_eval.reach import first_reachable
 from cpn_eval.scorers import make_scorer
 from cpn_eval.volume import Volume
 
@@ -126,12 +128,15 @@ def _attempt_arm_open_loop(job: EvalJob, world, arm, home, detector, rng) -> tup
     fusion = fuse_views(cfg, world, K, views, (sc.width, sc.height), job.noise, rng)
     observe = 1e3 * (time.perf_counter() - t)
     result = detect(detector, Volume.from_tsdf(fusion), world)
-    timing = {"observe": observe, "detect": result.timings_ms["total"]}
-    if not result.grasps:
-        return None, None, result, timing
     arm.set_q(home)
-    outcome = grasp_with_arm(ArmMotion(world, arm, cfg), result.grasps[0], cfg)
-    return result.grasps[0], outcome, result, timing
+    t = time.perf_counter()
+    index, unreachable = first_reachable(arm, world, result.grasps, cfg.eval)
+    timing = {"observe": observe, "detect": result.timings_ms["total"], "reach": 1e3 * (time.perf_counter() - t),
+              "unreachable": len(unreachable)}
+    if index is None:
+        return None, None, result, timing
+    outcome = grasp_with_arm(ArmMotion(world, arm, cfg), result.grasps[index], cfg)
+    return result.grasps[index], outcome, result, timing
 
 
 def arm_base(cfg) -> np.ndarray:

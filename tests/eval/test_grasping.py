@@ -124,3 +124,17 @@ def test_fingers_close_with_the_rated_effort_of_the_urdf():
     efforts = {float(j.find("limit").get("effort")) for j in root.findall("joint")
                if j.get("name", "").startswith("panda_finger_joint")}
     assert efforts == {load_config().eval.finger_force}
+
+
+def test_arm_open_loop_grasps_and_lifts_the_cube(cube_set, tmp_path):
+    cfg = _cfg("arm")
+    world, cube = _world(cfg, cube_set, tmp_path)
+    job = dataclasses.replace(_job(cfg, cube_set, tmp_path), open_loop=True)
+    arm, home = clutter.add_arm(world, cfg)
+    grasp, outcome, result, timing = clutter._attempt_arm_open_loop(job, world, arm, home,
+                                                                    clutter.detector_for(job, 0),
+                                                                    np.random.default_rng(0))
+    assert grasp is not None and abs(grasp.width - CUBE) < 0.006
+    assert outcome.reason == "success" and outcome.held == cube.name
+    assert grasp is result.grasps[timing["unreachable"]]  # the first grasp the look ahead passed
+    assert not world.bodies

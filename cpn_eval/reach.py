@@ -3,7 +3,7 @@
 The detector checks the hand against the TSDF and the known obstacles; it
 knows nothing of the arm behind the hand. With the arm, most failed attempts
 were arm links (wrist, forearm) striking a tray wall or the table on low side
-grasps (README "cpn eval-clutter"). Before the arm commits to a grasp,
+grasps (README "cpn eval-clutter"). For each grasp the arm might follow,
 :func:`reach_check` solves the inverse kinematics of the pre-grasp and then
 of the grasp, from the arm's current joints, with the controller's own law
 (damped least squares plus the null-space pull to mid-range, as Newton
@@ -14,8 +14,8 @@ A pose it cannot reach within the joint limits fails too. The fingers are
 left out: the detector checks them at their actual opening.
 
 The check borrows the simulated arm: joints are teleported and then put back
-exactly (positions and velocities), and nothing is stepped, so the
-simulation is the same with or without it.
+exactly (positions and velocities) and nothing is stepped: the check itself
+leaves no trace in the simulation.
 """
 from __future__ import annotations
 

@@ -11,7 +11,11 @@ on all pairs, at the data's own class balance, and on a balanced resample.
 Usage: python bench/bench_quality.py --data OUT [--data OUT2 ...] --checkpoint RUN/checkpoints/best.pt
        [--split val|all] [--markdown]
 Prints one JSON object: all pairs, and per view count (tsdf/<n>) and per object
-count; ``--split all`` scores every scene (scenes of held-out objects, say
+count, and ``by_negative_kind``: which negatives the scorers mistake for
+positives. That needs the kind of each negative, which a scene file records
+only as counts for the labels of all its views (``label_stats``: collisions,
+then pairs labelled 0 on their object, then mismatched), so it covers the
+volumes that hold exactly those pairs (the volume of all the views); ``--split all`` scores every scene (scenes of held-out objects, say
 procedural-test), ``--split val`` the validation scenes of ``cpn train``'s split
 (give the same ``--data`` folders as the training run), ``--markdown`` also
 prints the table to stderr.
@@ -30,7 +34,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpn_data.config import load_config  # noqa: E402
-from cpn_data.store import read_scene_volume, scene_object_names, scene_volume_keys  # noqa: E402
+from cpn_data.store import read_scene_volume, scene_object_names, scene_stats, scene_volume_keys  # noqa: E402
 from cpn_data.tsdf import gaussian_smooth  # noqa: E402
 from cpn_eval.detect import DEFAULT_CHECKPOINT  # noqa: E402
 from cpn_eval.volume import Sampler  # noqa: E402
@@ -74,6 +78,35 @@ def report(cpn: np.ndarray, anti: np.ndarray, labels: np.ndarray, anti_threshold
                          "antipodal": summary(anti[idx], labels[idx], anti_threshold)}}
 
 
+KINDS = ("collision", "label", "mismatched")  # the order of a volume's negatives (cpn_data.scene_labels)
+
+
+def negative_kinds(pos: np.ndarray, neg: np.ndarray, label_stats: dict) -> np.ndarray | None:
+    """(P + Q,) 0 for positives and 1 + the index in KINDS for negatives; None when the volume's pairs
+    are not the all-views set the counts describe."""
+    counts = [label_stats.get(f"neg_{k}", -1) for k in ("collision", "label", "mismatch")]
+    if len(pos) != label_stats.get("positives", -1) or len(neg) != sum(counts) or min(counts) < 0:
+        return None
+    return np.repeat(np.arange(4), [len(pos)] + counts).astype(np.int8)
+
+
+def kind_report(cpn: np.ndarray, anti: np.ndarray, kinds: np.ndarray) -> dict:
+    """Per negative kind: its share of the negatives and of the CPN's false positives (score >= 0.5), and
+    the AP of positives against that kind alone and against all negatives but it."""
+    pos = kinds == 0
+    fp = (kinds > 0) & (cpn >= 0.5)
+    out = {"volumes_pairs": int(len(kinds)), "cpn_false_positives": int(fp.sum())}
+    for i, name in enumerate(KINDS, start=1):
+        alone, without = pos | (kinds == i), (kinds != i)
+        out[name] = {"negatives": int((kinds == i).sum()),
+                     "share_of_negatives": round(float((kinds == i).sum() / max(1, (kinds > 0).sum())), 4),
+                     "share_of_cpn_false_positives": round(float((fp & (kinds == i)).sum() / max(1, fp.sum())), 4),
+                     "cpn_ap_alone": round(average_precision(cpn[alone], pos[alone]), 4),
+                     "antipodal_ap_alone": round(average_precision(anti[alone], pos[alone]), 4),
+                     "cpn_ap_without": round(average_precision(cpn[without], pos[without]), 4)}
+    return out
+
+
 def markdown(result: dict) -> str:
     """The AP table: one row per group (all, per view count, per object count)."""
     rows = ["| volumes | pairs | positives | CPN AP (natural) | antipodal AP (natural) | CPN accuracy (natural) "
@@ -105,19 +138,22 @@ def main() -> None:
     files = scene_files(args.data)
     scenes = split_scenes(files, cfg.train.val_fraction)[1] if args.split == "val" else files
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
-    cpn, anti, labels, views, objects = [], [], [], [], []
+    cpn, anti, labels, views, objects, kinds = [], [], [], [], [], []
     for path in scenes:
         num_objects = len(scene_object_names(path))
+        label_stats = scene_stats(path).get("label_stats", {})
         for n in scene_volume_keys(path):
             tsdf, pos, neg, _ = read_scene_volume(path, n)
             pairs = np.concatenate([pos, neg])
+            k = negative_kinds(pos, neg, label_stats)
+            kinds.append(np.full(len(pairs), -1, np.int8) if k is None else k)
             labels.append(np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.uint8))
             cpn.append(cpn_scores(model, tsdf, pairs))
             anti.append(antipodal_scores(tsdf, pairs, cfg))
             views.append(np.full(len(pairs), int(n)))
             objects.append(np.full(len(pairs), num_objects))
     cpn, anti, labels = np.concatenate(cpn), np.concatenate(anti), np.concatenate(labels)
-    views, objects = np.concatenate(views), np.concatenate(objects)
+    views, objects, kinds = np.concatenate(views), np.concatenate(objects), np.concatenate(kinds)
     anti_threshold = 1 - math.atan(cfg.labels.friction) / (math.pi / 2)
 
     def group(mask):
@@ -127,7 +163,8 @@ def main() -> None:
               "split": args.split, "scenes": len(scenes), "volumes": int(sum(len(scene_volume_keys(p)) for p in scenes)),
               "all": group(np.ones(len(labels), bool)),
               "by_views": {int(n): group(views == n) for n in np.unique(views)},
-              "by_objects": {int(k): group(objects == k) for k in np.unique(objects)}}
+              "by_objects": {int(k): group(objects == k) for k in np.unique(objects)},
+              "by_negative_kind": kind_report(cpn[kinds >= 0], anti[kinds >= 0], kinds[kinds >= 0])}
     print(json.dumps(result, indent=1))
     if args.markdown:
         print(markdown(json.loads(json.dumps(result))), file=sys.stderr)

@@ -12,6 +12,9 @@
    or mismatched: a positive's p1 re-paired with another visible contact within
    the gripper's reach so that the grasp vector turns by more than
    ``scene.mismatch_angle`` and the new pair fails the antipodal test.
+   A volume stores its negatives as the colliding pairs, then those labelled 0,
+   then the mismatched ones; the scene's ``label_stats`` count the three for the
+   labels of all its views.
 
 Hand check (exact geometry, not the TSDF): the other objects are their labelled
 meshes with every edge split to at most ``scene.hand_spacing`` = e; a pair's

@@ -295,6 +295,13 @@ def scene_object_names(path: Path) -> list[str]:
         return _names(f)
 
 
+def scene_stats(path: Path) -> dict:
+    """The ``stats`` attribute of a scene file (its ``label_stats``: the pair counts of all its views, by kind)."""
+    with _open(path, "scene") as f:
+        _check_scene_version(f, path)
+        return json.loads(f.attrs.get("stats", "{}"))
+
+
 def scene_volume_keys(path: Path) -> list[int]:
     """View counts n of the ``tsdf/<n>`` volumes in a scene file, ascending."""
     with _open(path, "scene") as f:

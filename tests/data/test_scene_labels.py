@@ -124,6 +124,9 @@ def test_label_scene_positive_negative_and_hidden(two_box_scene):
         assert not _rows(pos, wp["p1"][i], wp["p2"][i]) and not _rows(neg, wp["p1"][i], wp["p2"][i])
     assert out["stats"]["visible"] == 3
     assert len(pos) == 1 and out["stats"]["neg_mismatch"] == 1 and len(neg) == 3
+    # negatives in the order the counts give them (bench_quality's breakdown by kind relies on it)
+    assert (out["stats"]["neg_collision"], out["stats"]["neg_label"]) == (1, 1)
+    assert _rows(neg, wp["p1"][0], wp["p2"][0]) == [0] and _rows(neg, wp["p1"][3], wp["p2"][3]) == [1]
     mis = neg[-1]  # the mismatched pair starts at the positive's p1 and turns by > 17 deg
     np.testing.assert_allclose(mis[0], pos[0, 0])
     assert np.degrees(np.arccos(normalize(mis[1] - mis[0]) @ normalize(pos[0, 1] - pos[0, 0]))) > 17.0

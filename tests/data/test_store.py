@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from cpn_data.errors import InputError
-from cpn_data.store import ObjectLabels, SceneData, read_labels, read_scene, read_scene_volume, write_labels, \
-    write_scene
+from cpn_data.store import ObjectLabels, SceneData, read_labels, read_scene, read_scene_volume, scene_stats, \
+    write_labels, write_scene
 
 
 def _labels(rng):
@@ -35,8 +35,9 @@ def test_scene_round_trip(tmp_path):
                    tsdf={6: rng.random((4, 5, 6)) * 2 - 1}, tsdf_clean=rng.random((4, 5, 6)),
                    names=["a", "b"], poses=np.tile(np.eye(4), (2, 1, 1)), scales=np.ones(2),
                    pos=rng.random((3, 2, 3)), neg=rng.random((4, 2, 3)), intrinsics=np.eye(3),
-                   extrinsics=np.tile(np.eye(4), (6, 1, 1)))
+                   extrinsics=np.tile(np.eye(4), (6, 1, 1)), stats={"label_stats": {"positives": 3}})
     write_scene(tmp_path / "s.h5", sc)
+    assert scene_stats(tmp_path / "s.h5") == {"label_stats": {"positives": 3}}
     back = read_scene(tmp_path / "s.h5")
     assert back.names == ["a", "b"] and list(back.tsdf) == [6] and back.shape == (4, 5, 6)
     np.testing.assert_allclose(back.tsdf[6], sc.tsdf[6], atol=1e-3)  # stored as float16

@@ -179,6 +179,7 @@ class ModelConfig:
     groups: int = 4  # GroupNorm groups (0 disables normalisation); must divide every width
     slope: float = 0.01  # LeakyReLU negative slope
     symmetric: bool = True  # score(p1, p2) == score(p2, p1): the pair MLP is averaged over both contact orders
+    pair_geometry: bool = False  # the MLP also reads the pair's vector p2 - p1 and its length (grasp axis and width)
 
     def __post_init__(self):
         widths = (self.stem,) * (self.stem > 0) + tuple(self.encoder) + tuple(self.decoder) + tuple(self.mlp)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from cpn_data.config import TsdfConfig, config_from_dict
+from cpn_data.config import ModelConfig, TsdfConfig, config_from_dict
 from cpn_data.errors import ConfigError, InputError
 from cpn_train.model import CPN
 
@@ -74,8 +74,10 @@ def load_checkpoint(path: Path, device: str | torch.device = "cpu") -> dict:
 def model_config(state: dict, path: Path):
     """The ModelConfig and TsdfConfig stored in a checkpoint dict; InputError naming the file if they are bad."""
     try:
-        cfg = config_from_dict({k: state["config"][k] for k in ("model", "tsdf")})
-    except (ConfigError, KeyError, TypeError) as exc:
+        model = dict(state["config"]["model"])
+        model.setdefault("pair_geometry", False)  # checkpoints from before the setting read only the features
+        cfg = config_from_dict({"model": model, "tsdf": state["config"]["tsdf"]})
+    except (ConfigError, KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{path}: checkpoint has bad settings ({exc})") from None
     return cfg.model, cfg.tsdf
 
@@ -91,6 +93,22 @@ def load_weights(model: torch.nn.Module, state: dict, path: Path) -> None:
         lines = [line.strip() for line in str(exc).splitlines()[1:] if line.strip()]
         first = lines[0] if lines else str(exc).strip()
         raise InputError(f"{path}: weights do not match the stored model settings ({first})") from None
+
+
+def add_pair_geometry(weights: dict, cfg: ModelConfig) -> tuple[dict, ModelConfig]:
+    """A checkpoint's weights and ModelConfig, given the pair-geometry input if they lack it.
+
+    The first MLP layer gains zero weights for the 4 geometry inputs
+    (:func:`cpn_train.model.pair_geometry`), so the network scores every pair
+    exactly as before and learns to use the geometry when trained on. Weights
+    that have it already are returned as they are.
+    """
+    if cfg.pair_geometry:
+        return weights, cfg
+    weights = dict(weights)
+    w = weights["mlp.0.fc.weight"]  # (width, 2F)
+    weights["mlp.0.fc.weight"] = torch.cat([w, w.new_zeros(w.shape[0], 4)], dim=1)
+    return weights, dataclasses.replace(cfg, pair_geometry=True)
 
 
 def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[CPN, dict]:

@@ -5,6 +5,10 @@ through decoder levels that join the encoder output of the same resolution
 (a U-Net). For each contact of a pair, features are read from the finest
 ``feature_levels`` decoder levels by trilinear interpolation; the two
 contacts' features are concatenated and an MLP gives one logit per pair.
+With ``pair_geometry`` the MLP also reads the pair's own geometry (see
+:func:`pair_geometry`): the features say what the surface looks like around
+each contact, but not where the two contacts are relative to each other, i.e.
+the grasp axis and the opening width.
 
 Coordinates. A contact is a continuous voxel coordinate u of the input grid
 (DESIGN.md section 3: integer u is a voxel centre; index order (i, j, k) =
@@ -52,6 +56,20 @@ def sample_features(feat: torch.Tensor, u: torch.Tensor, stride: int = 1) -> tor
     # float32 even under autocast: a bfloat16 grid would be off by up to half a voxel at 128 voxels
     out = F.grid_sample(feat.float(), g, mode="bilinear", padding_mode="border", align_corners=True)
     return out.view(B, C, -1).transpose(1, 2)  # (B, M, C)
+
+
+GEOMETRY_SCALE = 32.0  # voxels: the pair vector is divided by this (32 voxels = 0.096 m at 3 mm), so it is O(1)
+
+
+def pair_geometry(pairs: torch.Tensor) -> torch.Tensor:
+    """pairs: (B, P, 2, 3) continuous voxel coordinates -> (B, P, 4): (u2 - u1) / 32 and its length / 32.
+
+    In the volume's own axes and voxel units, like the features: the vector's
+    direction is the grasp axis (its z part the axis's tilt from the table),
+    its length the opening the hand needs.
+    """
+    d = (pairs[:, :, 1] - pairs[:, :, 0]).float() / GEOMETRY_SCALE
+    return torch.cat([d, d.norm(dim=-1, keepdim=True)], dim=-1)
 
 
 def upsample_to(x: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
@@ -151,7 +169,7 @@ class CPN(nn.Module):
         self.decoder = Decoder(cfg)
         E, L = len(cfg.encoder), cfg.feature_levels
         self.strides = [2 ** (E - 1 - l) for l in range(len(cfg.decoder))][-L:]  # of the levels read
-        widths = [2 * cfg.feature_dim] + list(cfg.mlp)
+        widths = [2 * cfg.feature_dim + 4 * cfg.pair_geometry] + list(cfg.mlp)
         self.mlp = nn.Sequential(*[MLPBlock(a, b, cfg.slope) for a, b in zip(widths[:-1], widths[1:])])
         self.head = nn.Linear(widths[-1], 1)
 
@@ -170,9 +188,13 @@ class CPN(nn.Module):
         u = pairs.reshape(B, 2 * P, 3).float()
         f = torch.cat([sample_features(x, u, s) for x, s in zip(feats, self.strides)], dim=-1)  # (B, 2P, F)
         f = f.view(B, P, 2, -1)  # (B, P, 2, F)
-        logit = self.head(self.mlp(f.flatten(2)))  # (B, P, 1)
+        x, x_swap = f.flatten(2), f.flip(2).flatten(2)  # (B, P, 2F): contacts in order and swapped
+        if self.cfg.pair_geometry:
+            g = pair_geometry(pairs)  # (B, P, 4); swapping the contacts turns the vector round
+            x, x_swap = torch.cat([x, g], -1), torch.cat([x_swap, -g[..., :3], g[..., 3:]], -1)
+        logit = self.head(self.mlp(x))  # (B, P, 1)
         if self.cfg.symmetric:
-            logit = 0.5 * (logit + self.head(self.mlp(f.flip(2).flatten(2))))
+            logit = 0.5 * (logit + self.head(self.mlp(x_swap)))
         return logit.squeeze(-1).float()  # (B, P)
 
     def forward(self, tsdf: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:

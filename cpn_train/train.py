@@ -34,7 +34,8 @@ from cpn_data.config import Config, TsdfConfig, config_from_dict, settings_diff
 from cpn_data.errors import ConfigError, CpnError, InputError
 from cpn_data.objects import held_out_names
 from cpn_data.store import read_scene, scene_object_names
-from cpn_train.checkpoint import load_checkpoint, load_weights, model_config, save_checkpoint, unwrap
+from cpn_train.checkpoint import (add_pair_geometry, load_checkpoint, load_weights, model_config, save_checkpoint,
+                                  unwrap)
 from cpn_train.dataset import SceneVolumes, scene_files, split_scenes
 from cpn_train.metrics import json_safe, natural_and_balanced, plot_curves
 from cpn_train.model import CPN
@@ -147,6 +148,7 @@ def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
                          f"with --init PT")
     stored = {"model": state["config"]["model"], "train": dict(state["train_state"].get("train_config", {}))}
     stored["train"].setdefault("natural_fraction", 0.0)  # runs from before the setting drew balanced pairs
+    stored["model"] = {"pair_geometry": False, **stored["model"]}  # ... and read no pair geometry
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
                          ignore=RESUMABLE)
     if diff:
@@ -185,7 +187,9 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
     ``resume`` continues from RUN/checkpoints/last.pt (with the settings it
     was made with; only ``RESUMABLE`` may change). ``init``: a model
     checkpoint whose network (settings and weights) a new run starts from,
-    with a fresh optimizer. Returns a summary dict.
+    with a fresh optimizer; a network without the pair-geometry input gains it
+    (zero weights: :func:`add_pair_geometry`) when ``model.pair_geometry`` is
+    set. Returns a summary dict.
     """
     t_start = time.perf_counter()
     tc = cfg.train
@@ -225,6 +229,9 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
         state = _resume_state(last_path, cfg, digest) if resume and last_path.exists() else None
         start_from = state or (_init_state(Path(init), tsdf_cfg) if init is not None else None)
         model_cfg = model_config(start_from, init or last_path)[0] if start_from else cfg.model
+        if init is not None and not state and cfg.model.pair_geometry and not model_cfg.pair_geometry:
+            weights, model_cfg = add_pair_geometry(start_from["model"], model_cfg)  # the profile asks for it
+            start_from = {**start_from, "model": weights}
         torch.manual_seed(tc.seed)
         model = CPN(model_cfg).to(dev)
         optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)

@@ -6,7 +6,7 @@ import torch
 
 from cpn_data.config import TsdfConfig
 from cpn_data.errors import InputError
-from cpn_train.checkpoint import load_checkpoint, load_model, save_checkpoint
+from cpn_train.checkpoint import add_pair_geometry, load_checkpoint, load_model, save_checkpoint
 from cpn_train.model import CPN
 
 from tests.train.train_fixtures import TINY_MODEL
@@ -30,6 +30,27 @@ def test_round_trip_gives_identical_outputs(tmp_path):
     state = torch.load(tmp_path / "m.pt", weights_only=True)  # plain values only
     assert set(state) == {"format_version", "model", "config", "epoch", "metrics"}
     assert set(state["config"]) == {"model", "tsdf"}
+
+
+def test_a_checkpoint_from_before_pair_geometry_loads_without_it_and_gains_it_unchanged(tmp_path):
+    torch.manual_seed(0)
+    old_cfg = TINY_MODEL
+    assert not old_cfg.pair_geometry
+    old = CPN(old_cfg).eval()
+    save_checkpoint(tmp_path / "old.pt", old, TsdfConfig(shape=(12, 10, 8)), epoch=3, metrics={})
+    state = torch.load(tmp_path / "old.pt", weights_only=True)
+    del state["config"]["model"]["pair_geometry"]  # as written before the setting existed
+    torch.save(state, tmp_path / "old.pt")
+    loaded, meta = load_model(tmp_path / "old.pt")
+    assert meta["model_config"] == old_cfg
+    weights, cfg = add_pair_geometry(state["model"], meta["model_config"])
+    assert cfg == dataclasses.replace(TINY_MODEL, pair_geometry=True) and weights["mlp.0.fc.weight"].shape[1] == state["model"]["mlp.0.fc.weight"].shape[1] + 4
+    new = CPN(cfg).eval()
+    new.load_state_dict(weights)
+    tsdf, pairs = torch.rand(2, 1, 12, 10, 8) * 2 - 1, torch.rand(2, 9, 2, 3) * 7
+    with torch.no_grad():
+        torch.testing.assert_close(new(tsdf, pairs), old(tsdf, pairs), atol=1e-6, rtol=0)  # zero weights: same scores
+    assert add_pair_geometry(weights, cfg)[0] is weights  # has it already
 
 
 def test_missing_or_bad_checkpoint_names_the_file(tmp_path):

@@ -7,7 +7,7 @@ import torch
 
 from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, ConfigError, ModelConfig, load_config
 from cpn_data.grid import trilinear
-from cpn_train.model import CPN, ConvBlock3D, level_coordinate, sample_features, upsample_to
+from cpn_train.model import CPN, ConvBlock3D, level_coordinate, pair_geometry, sample_features, upsample_to
 
 from tests.train.train_fixtures import TINY_MODEL
 
@@ -147,6 +147,28 @@ def test_asymmetric_model_depends_on_the_contact_order():
     pairs = torch.rand(1, 7, 2, 3) * 7
     with torch.no_grad():
         assert (model(tsdf, pairs) - model(tsdf, pairs.flip(2))).abs().max() > 1e-4
+
+
+def test_pair_geometry_is_the_vector_and_its_length_in_32_voxel_units():
+    pairs = torch.tensor([[[[1.0, 2.0, 3.0], [1.0, 2.0 + 32.0, 3.0]], [[5.0, 5.0, 5.0], [5.0 - 12.0, 5.0, 5.0 + 16.0]]]])
+    torch.testing.assert_close(pair_geometry(pairs)[0], torch.tensor([[0.0, 1.0, 0.0, 1.0], [-0.375, 0.0, 0.5, 0.625]]))
+
+
+def test_pair_geometry_tells_apart_pairs_with_the_same_contact_features():
+    """A flat TSDF (the same value everywhere) gives every contact the same features far from the border:
+    without the geometry input two such pairs score alike whatever their width or axis; with it, not."""
+    torch.manual_seed(0)
+    tsdf = torch.full((1, 1, 24, 24, 24), 0.3)
+    narrow = torch.tensor([[10.0, 12.0, 12.0], [14.0, 12.0, 12.0]])  # 4 voxels along x
+    wide_up = torch.tensor([[12.0, 12.0, 8.0], [12.0, 12.0, 16.0]])  # 8 voxels along z (grid points of every level)
+    pairs = torch.stack([narrow, wide_up])[None]
+    with torch.no_grad():
+        plain = CPN(TINY_MODEL).eval()(tsdf, pairs)[0]
+        torch.testing.assert_close(plain[0], plain[1], atol=1e-6, rtol=0)
+        geo = CPN(dataclasses.replace(TINY_MODEL, pair_geometry=True)).eval()
+        scores = geo(tsdf, pairs)[0]
+        assert (scores[0] - scores[1]).abs() > 1e-3
+        torch.testing.assert_close(geo(tsdf, pairs.flip(2))[0], scores, atol=1e-6, rtol=0)  # still symmetric
 
 
 def test_bad_shapes_raise():

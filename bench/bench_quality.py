@@ -95,7 +95,7 @@ def kind_report(cpn: np.ndarray, anti: np.ndarray, kinds: np.ndarray) -> dict:
     the AP of positives against that kind alone and against all negatives but it."""
     pos = kinds == 0
     fp = (kinds > 0) & (cpn >= 0.5)
-    out = {"volumes_pairs": int(len(kinds)), "cpn_false_positives": int(fp.sum())}
+    out = {"pairs": int(len(kinds)), "cpn_false_positives": int(fp.sum())}
     for i, name in enumerate(KINDS, start=1):
         alone, without = pos | (kinds == i), (kinds != i)
         out[name] = {"negatives": int((kinds == i).sum()),

@@ -34,12 +34,14 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpn_data.config import load_config  # noqa: E402
+from cpn_data.grid import Grid  # noqa: E402
 from cpn_data.store import read_scene_volume, scene_object_names, scene_stats, scene_volume_keys  # noqa: E402
 from cpn_data.tsdf import gaussian_smooth  # noqa: E402
 from cpn_eval.detect import DEFAULT_CHECKPOINT  # noqa: E402
 from cpn_eval.volume import Sampler  # noqa: E402
 from cpn_train.checkpoint import load_model  # noqa: E402
 from cpn_train.dataset import scene_files, split_scenes  # noqa: E402
+from cpn_train.hand_fit import HandFit  # noqa: E402
 from cpn_train.metrics import average_precision, balanced_resample  # noqa: E402
 
 CHUNK = 4096  # pairs per network call
@@ -57,10 +59,15 @@ def antipodal_scores(tsdf: np.ndarray, pairs: np.ndarray, cfg) -> np.ndarray:
 
 
 @torch.no_grad()
-def cpn_scores(model, tsdf: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    feats = model.encode(torch.from_numpy(tsdf)[None, None])
-    out = [torch.sigmoid(model.classify(feats, torch.from_numpy(pairs[i:i + CHUNK].astype(np.float32))[None]))[0]
-           for i in range(0, len(pairs), CHUNK)]
+def cpn_scores(model, tsdf: np.ndarray, pairs: np.ndarray, hand_fit=None, grid: Grid | None = None) -> np.ndarray:
+    """(P,) CPN scores; hand_fit: a :class:`cpn_train.hand_fit.HandFit` for a model with that input (on ``grid``)."""
+    t = torch.from_numpy(tsdf)
+    feats = model.encode(t[None, None])
+    out = []
+    for i in range(0, len(pairs), CHUNK):
+        u = torch.from_numpy(pairs[i:i + CHUNK].astype(np.float32))
+        fit = hand_fit(t, grid, u)[None] if hand_fit is not None else None
+        out.append(torch.sigmoid(model.classify(feats, u[None], fit))[0])
     return torch.cat(out).numpy()
 
 
@@ -135,6 +142,7 @@ def main() -> None:
     cfg = load_config(args.config)
     torch.set_num_threads(2)
     model, meta = load_model(args.checkpoint)
+    hand_fit = HandFit(model.cfg.hand_fit, cfg) if model.cfg.hand_fit else None
     files = scene_files(args.data)
     scenes = split_scenes(files, cfg.train.val_fraction)[1] if args.split == "val" else files
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
@@ -143,12 +151,13 @@ def main() -> None:
         num_objects = len(scene_object_names(path))
         label_stats = scene_stats(path).get("label_stats", {})
         for n in scene_volume_keys(path):
-            tsdf, pos, neg, _ = read_scene_volume(path, n)
+            tsdf, pos, neg, g = read_scene_volume(path, n)
+            grid = Grid(tuple(float(v) for v in g["origin"]), tuple(tsdf.shape), g["voxel_size"])
             pairs = np.concatenate([pos, neg])
             k = negative_kinds(pos, neg, label_stats)
             kinds.append(np.full(len(pairs), -1, np.int8) if k is None else k)
             labels.append(np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.uint8))
-            cpn.append(cpn_scores(model, tsdf, pairs))
+            cpn.append(cpn_scores(model, tsdf, pairs, hand_fit, grid))
             anti.append(antipodal_scores(tsdf, pairs, cfg))
             views.append(np.full(len(pairs), int(n)))
             objects.append(np.full(len(pairs), num_objects))

@@ -180,6 +180,7 @@ class ModelConfig:
     slope: float = 0.01  # LeakyReLU negative slope
     symmetric: bool = True  # score(p1, p2) == score(p2, p1): the pair MLP is averaged over both contact orders
     pair_geometry: bool = False  # the MLP also reads the pair's vector p2 - p1 and its length (grasp axis and width)
+    hand_fit: int = 0  # > 0: the MLP also reads along how many of this many approaches the hand fits (cpn_train.hand_fit)
 
     def __post_init__(self):
         widths = (self.stem,) * (self.stem > 0) + tuple(self.encoder) + tuple(self.decoder) + tuple(self.mlp)
@@ -192,7 +193,7 @@ class ModelConfig:
             raise ConfigError(f"model.feature_levels must be 1 to {len(self.decoder)}, got {self.feature_levels}")
         if not self.mlp or min(self.mlp) <= 0:
             raise ConfigError(f"model.mlp must be a non-empty list of positive widths, got {list(self.mlp)}")
-        _nonnegative(self, "model", "stem", "blocks", "groups", "slope")
+        _nonnegative(self, "model", "stem", "blocks", "groups", "slope", "hand_fit")
         if self.groups and any(w % self.groups for w in widths[:len(widths) - len(self.mlp)]):
             raise ConfigError(f"model.groups = {self.groups} must divide every stem, encoder and decoder width")
 

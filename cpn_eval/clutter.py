@@ -71,7 +71,7 @@ class EvalJob:
 
 @functools.lru_cache(maxsize=4)
 def _detector(cfg, scorer: str, checkpoint: str | None, device: str, seed: int) -> GraspDetector:
-    return GraspDetector(make_scorer(scorer, checkpoint, device, seed), cfg, device)
+    return GraspDetector(make_scorer(scorer, checkpoint, device, seed, cfg), cfg, device)
 
 
 def detector_for(job: EvalJob, index: int) -> GraspDetector:

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from skimage.measure import marching_cubes
 
+from cpn_data.grid import Grid
 from cpn_data.tsdf import gaussian_smooth
 from cpn_eval.volume import Sampler, Volume
 
@@ -48,8 +49,8 @@ class Contacts:
     the same points. n1, n2: (N, 3) float32 outward unit normals (TSDF
     gradient) at p1 and p2, world frame. vertices: (V, 3) float32 world and
     faces: (F, 3) int64: the marching-cubes surface (all vertices, for drawing).
-    tsdf, smoothed: (nx, ny, nz) float32 input and smoothed TSDF.
-    timings_ms: smoothing, marching_cubes, ray_search.
+    tsdf, smoothed: (nx, ny, nz) float32 input and smoothed TSDF. grid: the
+    volume's :class:`cpn_data.grid.Grid`. timings_ms: smoothing, marching_cubes, ray_search.
     """
 
     p1: torch.Tensor
@@ -62,6 +63,7 @@ class Contacts:
     faces: np.ndarray
     tsdf: torch.Tensor  # (nx, ny, nz) float32 the input TSDF, on the device of the work
     smoothed: torch.Tensor  # (nx, ny, nz) float32 after Gaussian smoothing: the surface's source
+    grid: Grid | None = None
     timings_ms: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -205,4 +207,4 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
 
     vertices = (np.asarray(grid.origin) + (verts + 0.5) * vs).astype(np.float32)
     return Contacts(p1=p1, p2=p2, u1=u1, u2=u2, n1=n1, n2=n2, vertices=vertices, faces=faces,
-                    tsdf=raw, smoothed=smoothed, timings_ms=timings)
+                    tsdf=raw, smoothed=smoothed, grid=grid, timings_ms=timings)

@@ -98,7 +98,7 @@ def detect_file(cfg, scene_path, out_json, volume: str | None = None, scorer: st
         if not DEFAULT_CHECKPOINT.is_file():
             raise ConfigError(f"scorer 'cpn' needs --checkpoint PT (no default {DEFAULT_CHECKPOINT.name} in assets/)")
         checkpoint = DEFAULT_CHECKPOINT
-    detector = GraspDetector(make_scorer(scorer, checkpoint, device, seed), cfg, device)
+    detector = GraspDetector(make_scorer(scorer, checkpoint, device, seed, cfg), cfg, device)
     result = detector.detect(vol, obstacles=scene_walls(cfg, tsdf.shape, grid) if tray else None)
     if not all(math.isfinite(g.score) for g in result.grasps):
         raise InputError(f"{checkpoint if scorer == 'cpn' else scorer}: the scorer gave non-finite grasp scores "

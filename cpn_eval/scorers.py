@@ -19,6 +19,7 @@ from typing import Protocol
 
 import torch
 
+from cpn_data.config import load_config
 from cpn_data.errors import ConfigError, InputError
 from cpn_eval.contacts import Contacts
 
@@ -69,12 +70,15 @@ class CpnScorer:
     """The Contact-Point Network: sigmoid of ``CPN.forward(tsdf (1, 1, nx, ny, nz), pairs (1, P, 2, 3))``.
 
     checkpoint: a ``*.pt`` written by training (loaded with
-    ``cpn_train.checkpoint.load_model``); device: where the model runs.
+    ``cpn_train.checkpoint.load_model``); device: where the model runs; cfg:
+    the :class:`cpn_data.config.Config` whose ``detect`` and ``gripper``
+    settings give a model with the hand-fit input its numbers
+    (:mod:`cpn_train.hand_fit`, on the contacts' grid); default the default profile.
     """
 
     name = "cpn"
 
-    def __init__(self, checkpoint, device="cpu"):
+    def __init__(self, checkpoint, device="cpu", cfg=None):
         path = Path(checkpoint)
         if not path.is_file():
             raise InputError(f"{path}: checkpoint not found")
@@ -87,6 +91,11 @@ class CpnScorer:
         self._format = torch.channels_last_3d if self.device.type == "cpu" else torch.contiguous_format
         self.model.to(memory_format=self._format)
         self.checkpoint = str(path)
+        self.hand_fit = None
+        if self.model.cfg.hand_fit:
+            from cpn_train.hand_fit import HandFit
+
+            self.hand_fit = HandFit(self.model.cfg.hand_fit, cfg if cfg is not None else load_config(None))
 
     def check_volume(self, volume) -> None:
         """InputError when the volume's voxel size or truncation differ from the training grid's."""
@@ -106,16 +115,22 @@ class CpnScorer:
             x = tsdf.to(self.device, torch.float32)[None, None]  # (1, 1, nx, ny, nz)
             x = x.contiguous(memory_format=self._format)
             pairs = contacts.pairs().to(self.device, torch.float32)[None]  # (1, P, 2, 3)
-            logits = self.model(x, pairs)[0]  # (P,)
+            fit = None
+            if self.hand_fit is not None:
+                if contacts.grid is None:
+                    raise ValueError("a model with the hand-fit input needs the contacts' grid")
+                fit = self.hand_fit(tsdf.to(self.device, torch.float32), contacts.grid, pairs[0])[None]  # (1, P, 3)
+            logits = self.model(x, pairs, fit)[0]  # (P,)
             return torch.sigmoid(logits.float()).to(tsdf.device)
 
 
-def make_scorer(name: str, checkpoint=None, device="cpu", seed: int = 0) -> Scorer:
-    """A scorer by name: ``cpn`` (needs ``checkpoint``), ``antipodal`` or ``random``."""
+def make_scorer(name: str, checkpoint=None, device="cpu", seed: int = 0, cfg=None) -> Scorer:
+    """A scorer by name: ``cpn`` (needs ``checkpoint``; ``cfg`` as :class:`CpnScorer`), ``antipodal`` or
+    ``random``."""
     if name == "cpn":
         if checkpoint is None:
             raise ConfigError("scorer 'cpn' needs a checkpoint (--checkpoint PT)")
-        return CpnScorer(checkpoint, device)
+        return CpnScorer(checkpoint, device, cfg)
     if name == "antipodal":
         return AntipodalScorer()
     if name == "random":

@@ -22,7 +22,7 @@ import torch
 
 from cpn_data.config import ModelConfig, TsdfConfig, config_from_dict
 from cpn_data.errors import ConfigError, InputError
-from cpn_train.model import CPN
+from cpn_train.model import CPN, HAND_FIT_FEATURES
 
 CHECKPOINT_FORMAT = 1
 
@@ -75,7 +75,8 @@ def model_config(state: dict, path: Path):
     """The ModelConfig and TsdfConfig stored in a checkpoint dict; InputError naming the file if they are bad."""
     try:
         model = dict(state["config"]["model"])
-        model.setdefault("pair_geometry", False)  # checkpoints from before the setting read only the features
+        model.setdefault("pair_geometry", False)  # checkpoints from before the settings read only the features
+        model.setdefault("hand_fit", 0)
         cfg = config_from_dict({"model": model, "tsdf": state["config"]["tsdf"]})
     except (ConfigError, KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{path}: checkpoint has bad settings ({exc})") from None
@@ -95,20 +96,27 @@ def load_weights(model: torch.nn.Module, state: dict, path: Path) -> None:
         raise InputError(f"{path}: weights do not match the stored model settings ({first})") from None
 
 
-def add_pair_geometry(weights: dict, cfg: ModelConfig) -> tuple[dict, ModelConfig]:
-    """A checkpoint's weights and ModelConfig, given the pair-geometry input if they lack it.
+def add_inputs(weights: dict, cfg: ModelConfig, pair_geometry: bool, hand_fit: int) -> tuple[dict, ModelConfig]:
+    """A checkpoint's weights and ModelConfig, given the pair-geometry and hand-fit inputs a profile asks for.
 
-    The first MLP layer gains zero weights for the 4 geometry inputs
-    (:func:`cpn_train.model.pair_geometry`), so the network scores every pair
-    exactly as before and learns to use the geometry when trained on. Weights
-    that have it already are returned as they are.
+    For each input the weights lack and the arguments ask for (``pair_geometry``;
+    ``hand_fit`` > 0 approaches), the first MLP layer gains zero weights in that
+    input's place (:meth:`cpn_train.model.CPN.classify`: features, then the 4
+    geometry numbers, then the 3 hand-fit numbers), so the network scores every
+    pair exactly as before and learns to use the input when trained on. Inputs
+    the weights have already stay as they are.
     """
-    if cfg.pair_geometry:
+    w = weights["mlp.0.fc.weight"]  # (width, inputs)
+    first = 2 * cfg.feature_dim + 4 * cfg.pair_geometry  # where the hand-fit columns start
+    if pair_geometry and not cfg.pair_geometry:
+        w = torch.cat([w[:, :2 * cfg.feature_dim], w.new_zeros(w.shape[0], 4), w[:, 2 * cfg.feature_dim:]], dim=1)
+        cfg, first = dataclasses.replace(cfg, pair_geometry=True), first + 4
+    if hand_fit > 0 and not cfg.hand_fit:
+        w = torch.cat([w[:, :first], w.new_zeros(w.shape[0], HAND_FIT_FEATURES)], dim=1)
+        cfg = dataclasses.replace(cfg, hand_fit=int(hand_fit))
+    if w is weights["mlp.0.fc.weight"]:
         return weights, cfg
-    weights = dict(weights)
-    w = weights["mlp.0.fc.weight"]  # (width, 2F)
-    weights["mlp.0.fc.weight"] = torch.cat([w, w.new_zeros(w.shape[0], 4)], dim=1)
-    return weights, dataclasses.replace(cfg, pair_geometry=True)
+    return {**weights, "mlp.0.fc.weight": w}, cfg
 
 
 def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[CPN, dict]:

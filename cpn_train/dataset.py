@@ -17,6 +17,7 @@ import torch
 from torch.utils.data import Dataset
 
 from cpn_data.errors import InputError
+from cpn_data.grid import Grid
 from cpn_data.store import read_scene_volume, scene_volume_keys
 
 
@@ -121,7 +122,9 @@ def augment(volume: np.ndarray, pairs: np.ndarray, turns: int, flip_x: bool, fli
 
 
 class SceneVolumes(Dataset):
-    """Samples ``{"tsdf": (1, nx, ny, nz), "pairs": (P, 2, 3), "labels": (P,), "index": ()}``.
+    """Samples ``{"tsdf": (1, nx, ny, nz), "pairs": (P, 2, 3), "labels": (P,), "index": ()}``, and
+    ``"hand_fit": (P, 3)`` when the attribute ``hand_fit`` holds a :class:`cpn_train.hand_fit.HandFit`
+    (computed on the volume as augmented, on the scene's grid).
 
     files: scene files; pairs_per_volume: P, or None for every labelled pair
     of the volume (P varies: load with batch size 1); otherwise drawn by :func:`draw_pairs` with
@@ -141,6 +144,7 @@ class SceneVolumes(Dataset):
         self.augment = augment
         self.seed = seed
         self.epoch = 0
+        self.hand_fit = None  # a HandFit, for a model with the hand-fit input
 
     def set_epoch(self, epoch: int) -> None:
         """Pairs and augmentation of epoch ``epoch`` (call before iterating)."""
@@ -152,7 +156,7 @@ class SceneVolumes(Dataset):
     def __getitem__(self, idx: int) -> dict:
         path, n = self.items[idx]
         try:
-            volume, pos, neg, _ = read_scene_volume(path, n)
+            volume, pos, neg, grid = read_scene_volume(path, n)
         except OSError as exc:
             raise InputError(f"{path}: corrupt scene file, cannot read tsdf/{n} ({exc})") from None
         if self.shape is not None and volume.shape != self.shape:
@@ -171,5 +175,9 @@ class SceneVolumes(Dataset):
             turns = int(rng.integers(4)) if square else 0
             flip_x, flip_y = (bool(b) for b in rng.integers(2, size=2))
             volume, pairs = augment(volume, pairs, turns, flip_x, flip_y)
-        return {"tsdf": torch.from_numpy(volume)[None], "pairs": torch.from_numpy(pairs),
-                "labels": torch.from_numpy(labels), "index": idx}
+        out = {"tsdf": torch.from_numpy(volume)[None], "pairs": torch.from_numpy(pairs),
+               "labels": torch.from_numpy(labels), "index": idx}
+        if self.hand_fit is not None:  # turns about z and x/y flips keep the table where it is
+            g = Grid(tuple(float(v) for v in grid["origin"]), tuple(volume.shape), grid["voxel_size"])
+            out["hand_fit"] = self.hand_fit(out["tsdf"][0], g, out["pairs"])
+        return out

@@ -8,7 +8,9 @@ contacts' features are concatenated and an MLP gives one logit per pair.
 With ``pair_geometry`` the MLP also reads the pair's own geometry (see
 :func:`pair_geometry`): the features say what the surface looks like around
 each contact, but not where the two contacts are relative to each other, i.e.
-the grasp axis and the opening width.
+the grasp axis and the opening width. With ``hand_fit`` it also reads, per
+pair, whether the hand fits along the pair's approaches, numbers computed from
+the TSDF by :class:`cpn_train.hand_fit.HandFit` and given to :meth:`CPN.forward`.
 
 Coordinates. A contact is a continuous voxel coordinate u of the input grid
 (DESIGN.md section 3: integer u is a voxel centre; index order (i, j, k) =
@@ -26,6 +28,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from cpn_data.config import ModelConfig
+
+HAND_FIT_FEATURES = 3  # numbers per pair of cpn_train.hand_fit (kept equal there)
 
 
 def level_coordinate(u: torch.Tensor, stride: int) -> torch.Tensor:
@@ -169,7 +173,7 @@ class CPN(nn.Module):
         self.decoder = Decoder(cfg)
         E, L = len(cfg.encoder), cfg.feature_levels
         self.strides = [2 ** (E - 1 - l) for l in range(len(cfg.decoder))][-L:]  # of the levels read
-        widths = [2 * cfg.feature_dim + 4 * cfg.pair_geometry] + list(cfg.mlp)
+        widths = [2 * cfg.feature_dim + 4 * cfg.pair_geometry + HAND_FIT_FEATURES * (cfg.hand_fit > 0)] + list(cfg.mlp)
         self.mlp = nn.Sequential(*[MLPBlock(a, b, cfg.slope) for a, b in zip(widths[:-1], widths[1:])])
         self.head = nn.Linear(widths[-1], 1)
 
@@ -179,12 +183,18 @@ class CPN(nn.Module):
             raise ValueError(f"tsdf must be (B, 1, nx, ny, nz), got {tuple(tsdf.shape)}")
         return self.decoder(self.encoder(tsdf))[-self.cfg.feature_levels:]
 
-    def classify(self, feats: list[torch.Tensor], pairs: torch.Tensor) -> torch.Tensor:
-        """feats from :meth:`encode`; pairs: (B, P, 2, 3) continuous voxel coordinates -> logits (B, P)."""
+    def classify(self, feats: list[torch.Tensor], pairs: torch.Tensor,
+                 hand_fit: torch.Tensor | None = None) -> torch.Tensor:
+        """feats from :meth:`encode`; pairs: (B, P, 2, 3) continuous voxel coordinates; hand_fit: (B, P, 3)
+        :class:`cpn_train.hand_fit.HandFit` numbers, needed exactly when ``cfg.hand_fit`` -> logits (B, P)."""
         B = feats[0].shape[0]
         if pairs.ndim != 4 or pairs.shape[0] != B or pairs.shape[2:] != (2, 3):
             raise ValueError(f"pairs must be (B={B}, P, 2, 3), got {tuple(pairs.shape)}")
         P = pairs.shape[1]
+        want = (B, P, HAND_FIT_FEATURES) if self.cfg.hand_fit else None
+        if (None if hand_fit is None else tuple(hand_fit.shape)) != want:
+            raise ValueError(f"hand_fit must be {want if want else 'None'} for this model, got "
+                             f"{None if hand_fit is None else tuple(hand_fit.shape)}")
         u = pairs.reshape(B, 2 * P, 3).float()
         f = torch.cat([sample_features(x, u, s) for x, s in zip(feats, self.strides)], dim=-1)  # (B, 2P, F)
         f = f.view(B, P, 2, -1)  # (B, P, 2, F)
@@ -192,14 +202,18 @@ class CPN(nn.Module):
         if self.cfg.pair_geometry:
             g = pair_geometry(pairs)  # (B, P, 4); swapping the contacts turns the vector round
             x, x_swap = torch.cat([x, g], -1), torch.cat([x_swap, -g[..., :3], g[..., 3:]], -1)
+        if hand_fit is not None:  # the same for both contact orders
+            h = hand_fit.to(x.dtype)
+            x, x_swap = torch.cat([x, h], -1), torch.cat([x_swap, h], -1)
         logit = self.head(self.mlp(x))  # (B, P, 1)
         if self.cfg.symmetric:
             logit = 0.5 * (logit + self.head(self.mlp(x_swap)))
         return logit.squeeze(-1).float()  # (B, P)
 
-    def forward(self, tsdf: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
-        """tsdf: (B, 1, nx, ny, nz) float; pairs: (B, P, 2, 3) continuous voxel coordinates -> logits (B, P).
+    def forward(self, tsdf: torch.Tensor, pairs: torch.Tensor, hand_fit: torch.Tensor | None = None) -> torch.Tensor:
+        """tsdf: (B, 1, nx, ny, nz) float; pairs: (B, P, 2, 3) continuous voxel coordinates; hand_fit: (B, P, 3)
+        when ``cfg.hand_fit`` (see :meth:`classify`) -> logits (B, P).
 
         sigmoid(logits) is the score of each pair.
         """
-        return self.classify(self.encode(tsdf), pairs)
+        return self.classify(self.encode(tsdf), pairs, hand_fit)

@@ -34,9 +34,10 @@ from cpn_data.config import Config, TsdfConfig, config_from_dict, settings_diff
 from cpn_data.errors import ConfigError, CpnError, InputError
 from cpn_data.objects import held_out_names
 from cpn_data.store import read_scene, scene_object_names
-from cpn_train.checkpoint import (add_pair_geometry, load_checkpoint, load_weights, model_config, save_checkpoint,
+from cpn_train.checkpoint import (add_inputs, load_checkpoint, load_weights, model_config, save_checkpoint,
                                   unwrap)
 from cpn_train.dataset import SceneVolumes, scene_files, split_scenes
+from cpn_train.hand_fit import HandFit
 from cpn_train.metrics import json_safe, natural_and_balanced, plot_curves
 from cpn_train.model import CPN
 
@@ -110,6 +111,11 @@ def _loader(dataset, batch: int, workers: int, sampler=None, cuda: bool = False)
                       pin_memory=cuda, drop_last=False)
 
 
+def _hand_fit(batch: dict, device: torch.device) -> torch.Tensor | None:
+    """A batch's (B, P, 3) hand-fit numbers on ``device``, or None for a model without the input."""
+    return batch["hand_fit"].to(device, non_blocking=True) if "hand_fit" in batch else None
+
+
 @torch.no_grad()
 def evaluate(model: CPN, loader: DataLoader, device: torch.device, amp_dtype, pos_weight: float) -> dict:
     """Validation metrics of ``model`` over ``loader`` (every labelled pair of each volume), gathered over
@@ -118,7 +124,8 @@ def evaluate(model: CPN, loader: DataLoader, device: torch.device, amp_dtype, po
     volumes = []  # (sample index, logits, labels) per volume: sorted below, so any process count gives one order
     for batch in loader:
         with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-            out = model(batch["tsdf"].to(device, non_blocking=True), batch["pairs"].to(device, non_blocking=True))
+            out = model(batch["tsdf"].to(device, non_blocking=True), batch["pairs"].to(device, non_blocking=True),
+                        _hand_fit(batch, device))
         for i, index in enumerate(batch["index"].tolist()):
             volumes.append((index, out[i].float().cpu().numpy(), batch["labels"][i].numpy()))
     if dist.is_initialized():
@@ -148,7 +155,7 @@ def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
                          f"with --init PT")
     stored = {"model": state["config"]["model"], "train": dict(state["train_state"].get("train_config", {}))}
     stored["train"].setdefault("natural_fraction", 0.0)  # runs from before the setting drew balanced pairs
-    stored["model"] = {"pair_geometry": False, **stored["model"]}  # ... and read no pair geometry
+    stored["model"] = {"pair_geometry": False, "hand_fit": 0, **stored["model"]}  # ... and read no extra inputs
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
                          ignore=RESUMABLE)
     if diff:
@@ -187,9 +194,9 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
     ``resume`` continues from RUN/checkpoints/last.pt (with the settings it
     was made with; only ``RESUMABLE`` may change). ``init``: a model
     checkpoint whose network (settings and weights) a new run starts from,
-    with a fresh optimizer; a network without the pair-geometry input gains it
-    (zero weights: :func:`add_pair_geometry`) when ``model.pair_geometry`` is
-    set. Returns a summary dict.
+    with a fresh optimizer; a network without the pair-geometry or hand-fit input
+    gains it (zero weights: :func:`cpn_train.checkpoint.add_inputs`) when
+    ``model.pair_geometry`` or ``model.hand_fit`` asks for it. Returns a summary dict.
     """
     t_start = time.perf_counter()
     tc = cfg.train
@@ -229,11 +236,13 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
         state = _resume_state(last_path, cfg, digest) if resume and last_path.exists() else None
         start_from = state or (_init_state(Path(init), tsdf_cfg) if init is not None else None)
         model_cfg = model_config(start_from, init or last_path)[0] if start_from else cfg.model
-        if init is not None and not state and cfg.model.pair_geometry and not model_cfg.pair_geometry:
-            weights, model_cfg = add_pair_geometry(start_from["model"], model_cfg)  # the profile asks for it
+        if init is not None and not state:  # inputs the profile asks for and the model lacks
+            weights, model_cfg = add_inputs(start_from["model"], model_cfg, cfg.model.pair_geometry, cfg.model.hand_fit)
             start_from = {**start_from, "model": weights}
         torch.manual_seed(tc.seed)
         model = CPN(model_cfg).to(dev)
+        if model_cfg.hand_fit:
+            train_set.hand_fit = val_set.hand_fit = HandFit(model_cfg.hand_fit, cfg)
         optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=tc.lr_decay)
         amp_dtype = None
@@ -290,7 +299,7 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
                 pairs = batch["pairs"].to(dev, non_blocking=True)  # (B, P, 2, 3)
                 labels = batch["labels"].to(dev, non_blocking=True)  # (B, P)
                 with torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                    logits = net(tsdf, pairs)  # (B, P)
+                    logits = net(tsdf, pairs, _hand_fit(batch, dev))  # (B, P)
                 loss = F.binary_cross_entropy_with_logits(logits.float(), labels, pos_weight=pos_weight)
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()

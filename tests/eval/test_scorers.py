@@ -61,3 +61,33 @@ def test_cpn_scorer_is_the_sigmoid_of_the_network(tmp_path):
         want = torch.sigmoid(model(tsdf[None, None], torch.stack([u1, u2], 1)[None]))[0]
     np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-5)
     assert CpnScorer(tmp_path / "c.pt").score(tsdf, _contacts(np.zeros((0, 3)), np.zeros((0, 3)))).shape == (0,)
+
+
+def test_cpn_scorer_gives_a_hand_fit_model_its_numbers_on_the_contacts_grid(tmp_path):
+    from cpn_data.config import load_config
+    from cpn_data.grid import Grid
+    from cpn_train.checkpoint import save_checkpoint
+    from cpn_train.hand_fit import HandFit
+    from cpn_train.model import CPN
+
+    torch.manual_seed(0)
+    model = CPN(ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16,), groups=2, hand_fit=4)).eval()
+    with torch.no_grad():
+        model.mlp[0].fc.weight[:, -3:] = 5.0 * torch.randn(16, 3)  # make the numbers count
+    save_checkpoint(tmp_path / "c.pt", model, TsdfConfig(), epoch=1, metrics={})
+    grid = Grid((0.0, 0.0, -0.012), (16, 12, 10), 0.003)
+    tsdf = torch.where(torch.rand(16, 12, 10) < 0.1, -0.5, 1.0)
+    u = torch.rand(30, 2, 3) * torch.tensor([15.0, 11, 9])
+    c = _contacts(n1=torch.zeros(30, 3), n2=torch.zeros(30, 3))
+    c.u1, c.u2 = u[:, 0], u[:, 1]
+    with pytest.raises(ValueError, match="needs the contacts' grid"):
+        CpnScorer(tmp_path / "c.pt").score(tsdf, c)
+    c.grid = grid
+    got = CpnScorer(tmp_path / "c.pt").score(tsdf, c)
+    fit = HandFit(4, load_config(None))(tsdf, grid, u)
+    assert fit[:, 0].min() < fit[:, 0].max()  # the pairs differ in how free they are
+    with torch.no_grad():
+        want = torch.sigmoid(model(tsdf[None, None], u[None], fit[None]))[0]
+        blind = torch.sigmoid(model(tsdf[None, None], u[None], torch.zeros(1, 30, 3)))[0]
+    np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-5)
+    assert (got - blind).abs().max() > 1e-3

@@ -6,7 +6,7 @@ import torch
 
 from cpn_data.config import TsdfConfig
 from cpn_data.errors import InputError
-from cpn_train.checkpoint import add_pair_geometry, load_checkpoint, load_model, save_checkpoint
+from cpn_train.checkpoint import add_inputs, load_checkpoint, load_model, save_checkpoint
 from cpn_train.model import CPN
 
 from tests.train.train_fixtures import TINY_MODEL
@@ -32,25 +32,44 @@ def test_round_trip_gives_identical_outputs(tmp_path):
     assert set(state["config"]) == {"model", "tsdf"}
 
 
-def test_a_checkpoint_from_before_pair_geometry_loads_without_it_and_gains_it_unchanged(tmp_path):
+def test_a_checkpoint_from_before_the_extra_inputs_loads_without_them_and_gains_them_unchanged(tmp_path):
     torch.manual_seed(0)
     old_cfg = TINY_MODEL
     assert not old_cfg.pair_geometry
     old = CPN(old_cfg).eval()
     save_checkpoint(tmp_path / "old.pt", old, TsdfConfig(shape=(12, 10, 8)), epoch=3, metrics={})
     state = torch.load(tmp_path / "old.pt", weights_only=True)
-    del state["config"]["model"]["pair_geometry"]  # as written before the setting existed
+    del state["config"]["model"]["pair_geometry"], state["config"]["model"]["hand_fit"]  # as before the settings
     torch.save(state, tmp_path / "old.pt")
     loaded, meta = load_model(tmp_path / "old.pt")
     assert meta["model_config"] == old_cfg
-    weights, cfg = add_pair_geometry(state["model"], meta["model_config"])
+    weights, cfg = add_inputs(state["model"], meta["model_config"], pair_geometry=True, hand_fit=0)
     assert cfg == dataclasses.replace(TINY_MODEL, pair_geometry=True) and weights["mlp.0.fc.weight"].shape[1] == state["model"]["mlp.0.fc.weight"].shape[1] + 4
     new = CPN(cfg).eval()
     new.load_state_dict(weights)
     tsdf, pairs = torch.rand(2, 1, 12, 10, 8) * 2 - 1, torch.rand(2, 9, 2, 3) * 7
+    fit = torch.rand(2, 9, 3)
     with torch.no_grad():
         torch.testing.assert_close(new(tsdf, pairs), old(tsdf, pairs), atol=1e-6, rtol=0)  # zero weights: same scores
-    assert add_pair_geometry(weights, cfg)[0] is weights  # has it already
+        assert add_inputs(weights, cfg, pair_geometry=True, hand_fit=0)[0] is weights  # has it already
+        # then the hand-fit input, after the geometry: still the same scores, whatever the numbers
+        both, both_cfg = add_inputs(weights, cfg, pair_geometry=True, hand_fit=8)
+        assert both_cfg == dataclasses.replace(cfg, hand_fit=8) and both["mlp.0.fc.weight"].shape[1] == weights["mlp.0.fc.weight"].shape[1] + 3
+        fitted = CPN(both_cfg).eval()
+        fitted.load_state_dict(both)
+        torch.testing.assert_close(fitted(tsdf, pairs, fit), old(tsdf, pairs), atol=1e-6, rtol=0)
+        # the geometry added to a model that has the hand fit goes before the hand-fit columns
+        fit_only, fit_cfg = add_inputs(state["model"], old_cfg, pair_geometry=False, hand_fit=8)
+        fit_model = CPN(fit_cfg).eval()
+        fit_model.load_state_dict(fit_only)
+        fit_only["mlp.0.fc.weight"][:, -3:] = torch.randn(fit_only["mlp.0.fc.weight"].shape[0], 3)
+        fit_model.load_state_dict(fit_only)
+        geo, geo_cfg = add_inputs(fit_only, fit_cfg, pair_geometry=True, hand_fit=8)
+        assert geo_cfg == dataclasses.replace(TINY_MODEL, pair_geometry=True, hand_fit=8)
+        geo_model = CPN(geo_cfg).eval()
+        geo_model.load_state_dict(geo)
+        torch.testing.assert_close(geo_model(tsdf, pairs, fit), fit_model(tsdf, pairs, fit), atol=1e-6, rtol=0)
+        assert (fit_model(tsdf, pairs, fit) - old(tsdf, pairs)).abs().max() > 1e-4  # the hand-fit weights count
 
 
 def test_missing_or_bad_checkpoint_names_the_file(tmp_path):

@@ -171,6 +171,21 @@ def test_pair_geometry_tells_apart_pairs_with_the_same_contact_features():
         torch.testing.assert_close(geo(tsdf, pairs.flip(2))[0], scores, atol=1e-6, rtol=0)  # still symmetric
 
 
+def test_hand_fit_input_is_needed_read_and_the_same_for_both_contact_orders():
+    torch.manual_seed(0)
+    model = CPN(dataclasses.replace(TINY_MODEL, hand_fit=8)).eval()
+    tsdf, pairs = torch.rand(1, 1, 12, 10, 8) * 2 - 1, torch.rand(1, 5, 2, 3) * 7
+    fits = torch.zeros(1, 5, 3), torch.ones(1, 5, 3)
+    with torch.no_grad():
+        fitted = [model(tsdf, pairs, f)[0] for f in fits]
+        assert (fitted[0] - fitted[1]).abs().min() > 1e-4  # every pair's score moves with its numbers
+        torch.testing.assert_close(model(tsdf, pairs.flip(2), fits[1])[0], fitted[1], atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match=r"hand_fit must be \(1, 5, 3\) for this model, got None"):
+        model(tsdf, pairs)
+    with pytest.raises(ValueError, match="hand_fit must be None for this model"):
+        CPN(TINY_MODEL)(tsdf, pairs, fits[0])
+
+
 def test_bad_shapes_raise():
     model = CPN(TINY_MODEL)
     with pytest.raises(ValueError, match="tsdf must be"):

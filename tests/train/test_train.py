@@ -162,17 +162,22 @@ def test_resume_refuses_a_model_checkpoint_and_init_fine_tunes_it(scenes, tiny_t
     assert tuned["epoch"] == 1 and tuned["config"]["model"] == load_checkpoint(best)["config"]["model"]
     res = runner.invoke(app, ["train", "--run", str(first), "--resume", "--init", str(best), *base])
     assert res.exit_code == 2 and "--init starts a new run" in res.output
-    # a model without the pair-geometry input gains it when the profile asks for it, all else its own
+    # a model without the pair-geometry (hand-fit) input gains it when the profile asks for it, all else its own;
+    # the run computes the hand-fit numbers of its training and validation pairs
     plain = tmp_path / "plain.pt"
     save_checkpoint(plain, CPN(TINY_MODEL), TsdfConfig(), 1, {})
-    geo_toml = tmp_path / "geo.toml"
-    geo_toml.write_text(tiny_toml.read_text().replace("[model]", "[model]\npair_geometry = true"))
-    geo = [str(geo_toml) if a == str(tiny_toml) else a for a in base]
-    res = runner.invoke(app, ["train", "--run", str(tmp_path / "widened"), "--init", str(plain), *geo])
-    assert res.exit_code == 0, res.output
-    widened = load_checkpoint(tmp_path / "widened" / "checkpoints" / "last.pt")
-    assert widened["config"]["model"] == {**load_checkpoint(plain)["config"]["model"], "pair_geometry": True}
-    assert widened["model"]["mlp.0.fc.weight"].shape[1] == load_checkpoint(plain)["model"]["mlp.0.fc.weight"].shape[1] + 4
+    plain_state = load_checkpoint(plain)
+    for line, key, value, columns in (("pair_geometry = true", "pair_geometry", True, 4), ("hand_fit = 4", "hand_fit", 4, 3)):
+        toml = tmp_path / f"{key}.toml"
+        toml.write_text(tiny_toml.read_text().replace("[model]", f"[model]\n{line}"))
+        args = [str(toml) if a == str(tiny_toml) else a for a in base]
+        res = runner.invoke(app, ["train", "--run", str(tmp_path / key), "--init", str(plain), *args])
+        assert res.exit_code == 0, res.output
+        widened = load_checkpoint(tmp_path / key / "checkpoints" / "last.pt")
+        assert widened["config"]["model"] == {**plain_state["config"]["model"], key: value}
+        weight = widened["model"]["mlp.0.fc.weight"]
+        assert weight.shape[1] == plain_state["model"]["mlp.0.fc.weight"].shape[1] + columns
+        assert weight[:, -columns:].abs().max() > 0  # trained on
     coarse = tmp_path / "coarse.pt"
     save_checkpoint(coarse, CPN(TINY_MODEL), TsdfConfig(voxel_size=0.004), 1, {})
     res = runner.invoke(app, ["train", "--run", str(tmp_path / "r5"), "--init", str(coarse), *base])

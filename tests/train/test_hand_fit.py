@@ -1,0 +1,47 @@
+"""cpn_train/hand_fit.py: the hand-fit numbers on a synthetic TSDF of a box on the table."""
+import numpy as np
+import torch
+
+from cpn_data.config import load_config
+from cpn_data.grid import Grid
+from cpn_train.hand_fit import HandFit
+
+GRID = Grid((-0.096, -0.096, -0.012), (64, 64, 48), 0.003)
+
+
+def _tsdf(ring: bool) -> torch.Tensor:
+    """+1 free; -0.5 (observed inside) below the table top and in a 4 x 4 x 6 cm box at the centre; with
+    ``ring``, also a 2 cm thick wall 1 cm around the box, 12 cm tall."""
+    c = GRID.centres()
+    x, y, z = np.abs(c[..., 0]), np.abs(c[..., 1]), c[..., 2]
+    inside = (z < 0) | ((np.maximum(x, y) < 0.02) & (z < 0.06))
+    if ring:
+        inside |= (np.maximum(x, y) > 0.03) & (np.maximum(x, y) < 0.05) & (z < 0.12)
+    return torch.as_tensor(np.where(inside, -0.5, 1.0), dtype=torch.float32)
+
+
+def _pair() -> torch.Tensor:
+    """(1, 2, 3) voxel coordinates of contacts on the box's -x and +x faces, 3 cm up."""
+    return torch.as_tensor(GRID.world_to_voxel(np.array([[[-0.02, 0.0, 0.03], [0.02, 0.0, 0.03]]])),
+                           dtype=torch.float32)
+
+
+def test_the_hand_fits_a_lone_box_and_not_one_walled_in():
+    fit = HandFit(8, load_config(None))
+    alone = fit(_tsdf(ring=False), GRID, _pair())
+    walled = fit(_tsdf(ring=True), GRID, _pair())
+    assert alone.shape == (1, 3) and alone.dtype == torch.float32
+    free, strict, doubt = alone[0].tolist()
+    assert free >= 0.5 and strict == free and doubt == 0.0  # from above and the sides; nothing unseen
+    torch.testing.assert_close(walled[0], torch.tensor([0.0, 0.0, 1.0]))  # the fingers hit the wall everywhere
+    torch.testing.assert_close(fit(_tsdf(ring=False), GRID, _pair().flip(1)), alone)  # either contact order
+
+
+def test_unseen_space_around_the_box_is_doubtful_not_free():
+    """Never-observed voxels (-1) far from any seen surface are doubtful: the approaches through them count
+    as free, but not strictly free, and some of the hand's points are doubtful."""
+    tsdf = _tsdf(ring=False)
+    z = torch.as_tensor(GRID.centres()[..., 2])
+    tsdf[z > 0.09] = -1.0  # the space above 9 cm was never seen
+    free, strict, doubt = HandFit(8, load_config(None))(tsdf, GRID, _pair())[0].tolist()
+    assert free >= 0.5 and strict < free and 0.0 < doubt < 1.0

@@ -9,7 +9,7 @@ baseline, the friction-cone threshold of the labels, quality >= 1 - atan(mu) / 9
 on all pairs, at the data's own class balance, and on a balanced resample.
 
 Usage: python bench/bench_quality.py --data OUT [--data OUT2 ...] --checkpoint RUN/checkpoints/best.pt
-       [--split val|all] [--markdown]
+       [--split val|all] [--hand-fit A] [--markdown]
 Prints one JSON object: all pairs, and per view count (tsdf/<n>) and per object
 count, and ``by_negative_kind``: which negatives the scorers mistake for
 positives. That needs the kind of each negative, which a scene file records
@@ -18,7 +18,11 @@ then pairs labelled 0 on their object, then mismatched), so it covers the
 volumes that hold exactly those pairs (the volume of all the views); ``--split all`` scores every scene (scenes of held-out objects, say
 procedural-test), ``--split val`` the validation scenes of ``cpn train``'s split
 (give the same ``--data`` folders as the training run), ``--markdown`` also
-prints the table to stderr.
+prints the table to stderr. With ``--hand-fit A``, or a model that reads the
+hand-fit numbers (:mod:`cpn_train.hand_fit`), ``hand_fit`` gives the AP of the
+share of free approaches alone and of the CPN's scores kept only where an
+approach is free, and ``by_negative_kind`` the share of each kind that has a
+free approach.
 """
 from __future__ import annotations
 
@@ -59,15 +63,13 @@ def antipodal_scores(tsdf: np.ndarray, pairs: np.ndarray, cfg) -> np.ndarray:
 
 
 @torch.no_grad()
-def cpn_scores(model, tsdf: np.ndarray, pairs: np.ndarray, hand_fit=None, grid: Grid | None = None) -> np.ndarray:
-    """(P,) CPN scores; hand_fit: a :class:`cpn_train.hand_fit.HandFit` for a model with that input (on ``grid``)."""
-    t = torch.from_numpy(tsdf)
-    feats = model.encode(t[None, None])
+def cpn_scores(model, tsdf: np.ndarray, pairs: np.ndarray, fit: torch.Tensor | None = None) -> np.ndarray:
+    """(P,) CPN scores; fit: the pairs' (P, 3) hand-fit numbers, for a model with that input."""
+    feats = model.encode(torch.from_numpy(tsdf)[None, None])
     out = []
     for i in range(0, len(pairs), CHUNK):
-        u = torch.from_numpy(pairs[i:i + CHUNK].astype(np.float32))
-        fit = hand_fit(t, grid, u)[None] if hand_fit is not None else None
-        out.append(torch.sigmoid(model.classify(feats, u[None], fit))[0])
+        u = torch.from_numpy(pairs[i:i + CHUNK].astype(np.float32))[None]
+        out.append(torch.sigmoid(model.classify(feats, u, fit[None, i:i + CHUNK] if model.cfg.hand_fit else None))[0])
     return torch.cat(out).numpy()
 
 
@@ -97,12 +99,15 @@ def negative_kinds(pos: np.ndarray, neg: np.ndarray, label_stats: dict) -> np.nd
     return np.repeat(np.arange(4), [len(pos)] + counts).astype(np.int8)
 
 
-def kind_report(cpn: np.ndarray, anti: np.ndarray, kinds: np.ndarray) -> dict:
+def kind_report(cpn: np.ndarray, anti: np.ndarray, kinds: np.ndarray, free: np.ndarray | None = None) -> dict:
     """Per negative kind: its share of the negatives and of the CPN's false positives (score >= 0.5), and
-    the AP of positives against that kind alone and against all negatives but it."""
+    the AP of positives against that kind alone and against all negatives but it; with ``free`` (which
+    pairs have an approach the hand fits, by the hand-fit numbers), the share of each kind that has one."""
     pos = kinds == 0
     fp = (kinds > 0) & (cpn >= 0.5)
     out = {"pairs": int(len(kinds)), "cpn_false_positives": int(fp.sum())}
+    if free is not None:
+        out["positives_with_free_approach"] = round(float(free[pos].mean()), 4) if pos.any() else None
     for i, name in enumerate(KINDS, start=1):
         alone, without = pos | (kinds == i), (kinds != i)
         out[name] = {"negatives": int((kinds == i).sum()),
@@ -111,6 +116,8 @@ def kind_report(cpn: np.ndarray, anti: np.ndarray, kinds: np.ndarray) -> dict:
                      "cpn_ap_alone": round(average_precision(cpn[alone], pos[alone]), 4),
                      "antipodal_ap_alone": round(average_precision(anti[alone], pos[alone]), 4),
                      "cpn_ap_without": round(average_precision(cpn[without], pos[without]), 4)}
+        if free is not None:
+            out[name]["with_free_approach"] = round(float(free[kinds == i].mean()), 4) if (kinds == i).any() else None
     return out
 
 
@@ -136,17 +143,21 @@ def main() -> None:
     ap.add_argument("--split", choices=("val", "all"), default="val",
                     help="val: the validation scenes of `cpn train`'s split; all: every scene (held-out objects)")
     ap.add_argument("--max-scenes", type=int, default=None)
+    ap.add_argument("--hand-fit", type=int, default=0, metavar="A",
+                    help="also report what the hand-fit numbers of A approaches alone tell (default: the model's "
+                         "A when it reads them)")
     ap.add_argument("--markdown", action="store_true", help="also print the table to stderr")
     args = ap.parse_args()
     args.data = args.data or [Path(__file__).resolve().parent.parent / "out" / "demo"]
     cfg = load_config(args.config)
     torch.set_num_threads(2)
     model, meta = load_model(args.checkpoint)
-    hand_fit = HandFit(model.cfg.hand_fit, cfg) if model.cfg.hand_fit else None
+    approaches = model.cfg.hand_fit or args.hand_fit
+    hand_fit = HandFit(approaches, cfg) if approaches else None
     files = scene_files(args.data)
     scenes = split_scenes(files, cfg.train.val_fraction)[1] if args.split == "val" else files
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
-    cpn, anti, labels, views, objects, kinds = [], [], [], [], [], []
+    cpn, anti, labels, views, objects, kinds, free = [], [], [], [], [], [], []
     for path in scenes:
         num_objects = len(scene_object_names(path))
         label_stats = scene_stats(path).get("label_stats", {})
@@ -157,12 +168,16 @@ def main() -> None:
             k = negative_kinds(pos, neg, label_stats)
             kinds.append(np.full(len(pairs), -1, np.int8) if k is None else k)
             labels.append(np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.uint8))
-            cpn.append(cpn_scores(model, tsdf, pairs, hand_fit, grid))
+            fit = hand_fit(torch.from_numpy(tsdf), grid, torch.from_numpy(pairs.astype(np.float32))) \
+                if hand_fit is not None else None
+            cpn.append(cpn_scores(model, tsdf, pairs, fit))
+            free.append(fit[:, 0].numpy() if fit is not None else np.zeros(0))
             anti.append(antipodal_scores(tsdf, pairs, cfg))
             views.append(np.full(len(pairs), int(n)))
             objects.append(np.full(len(pairs), num_objects))
     cpn, anti, labels = np.concatenate(cpn), np.concatenate(anti), np.concatenate(labels)
     views, objects, kinds = np.concatenate(views), np.concatenate(objects), np.concatenate(kinds)
+    free = np.concatenate(free) if hand_fit is not None else None  # (pairs,) share of free approaches
     anti_threshold = 1 - math.atan(cfg.labels.friction) / (math.pi / 2)
 
     def group(mask):
@@ -173,7 +188,12 @@ def main() -> None:
               "all": group(np.ones(len(labels), bool)),
               "by_views": {int(n): group(views == n) for n in np.unique(views)},
               "by_objects": {int(k): group(objects == k) for k in np.unique(objects)},
-              "by_negative_kind": kind_report(cpn[kinds >= 0], anti[kinds >= 0], kinds[kinds >= 0])}
+              "by_negative_kind": kind_report(cpn[kinds >= 0], anti[kinds >= 0], kinds[kinds >= 0],
+                                              None if free is None else free[kinds >= 0] > 0)}
+    if free is not None:  # the hand-fit numbers alone, and as a filter on the CPN's scores
+        result["hand_fit"] = {"approaches": approaches, "model_reads_them": bool(model.cfg.hand_fit),
+                              "free_share_ap": round(average_precision(free, labels), 4),
+                              "cpn_ap_where_free": round(average_precision(cpn * (free > 0), labels), 4)}
     print(json.dumps(result, indent=1))
     if args.markdown:
         print(markdown(json.loads(json.dumps(result))), file=sys.stderr)

@@ -5,6 +5,7 @@ import torch
 from cpn_data.config import load_config
 from cpn_eval.detect import DEFAULT_CHECKPOINT
 from cpn_train.checkpoint import load_model
+from cpn_train.hand_fit import HandFit
 from tests.eval.synthetic import cube_on_table
 
 
@@ -32,10 +33,11 @@ def test_shipped_checkpoint_scores_a_cube_sensibly():
         "top_to_side": (c + [0, 0, 0.02], c + [0.02, 0, -0.01]),  # normals 90 deg apart
         "across_x_low": (c + [-0.02, 0, -0.017], c + [0.02, 0, -0.017]),  # fingertips would hit the table
     }
-    u = np.stack([vol.grid.world_to_voxel(np.array(p)) for p in pairs.values()]).astype(np.float32)
-    tsdf = torch.as_tensor(np.asarray(vol.tsdf), dtype=torch.float32)[None, None]
+    u = torch.from_numpy(np.stack([vol.grid.world_to_voxel(np.array(p)) for p in pairs.values()]).astype(np.float32))
+    tsdf = torch.as_tensor(np.asarray(vol.tsdf), dtype=torch.float32)
+    fit = HandFit(model.cfg.hand_fit, load_config())(tsdf, vol.grid, u)[None] if model.cfg.hand_fit else None
     with torch.no_grad():
-        s = dict(zip(pairs, torch.sigmoid(model(tsdf, torch.from_numpy(u)[None]))[0].tolist()))
+        s = dict(zip(pairs, torch.sigmoid(model(tsdf[None, None], u[None], fit))[0].tolist()))
     assert s["across_x"] > 0.8 and s["across_y_high"] > 0.8
     assert s["diagonal"] < 0.5
     assert s["top_to_side"] < 0.2 and s["across_x_low"] < 0.2

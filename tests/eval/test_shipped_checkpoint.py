@@ -1,5 +1,8 @@
-"""The default checkpoint that ships in assets/: it loads, matches the default profile and has learned."""
+"""The checkpoints that ship in assets/: they load and have learned; the default one matches the default profile."""
+import dataclasses
+
 import numpy as np
+import pytest
 import torch
 
 from cpn_data.config import load_config
@@ -21,9 +24,20 @@ def test_shipped_checkpoint_matches_default_profile():
     assert meta["metrics"]["val_ap"] > 0.7 and meta["metrics"]["val_balanced_ap"] > 0.95
 
 
-def test_shipped_checkpoint_scores_a_cube_sensibly():
+# the model with the hand-fit input (README: "Hand fit, measured"): not the default yet
+HAND_FIT_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_hand_fit.pt")
+
+
+def test_hand_fit_checkpoint_reads_the_hand_fit_and_beats_the_default_on_validation():
+    model, meta = load_model(HAND_FIT_CHECKPOINT)
+    assert meta["model_config"] == dataclasses.replace(load_config().model, hand_fit=8)  # else the default profile
+    assert meta["metrics"]["val_ap"] > load_model(DEFAULT_CHECKPOINT)[1]["metrics"]["val_ap"] + 0.03
+
+
+@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, HAND_FIT_CHECKPOINT], ids=["default", "hand_fit"])
+def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
     """Trained on fused scenes of procedural objects and primitives; an analytic 4 cm cube is new to it."""
-    model, _ = load_model(DEFAULT_CHECKPOINT)
+    model, _ = load_model(checkpoint)
     vol = cube_on_table(0.04, view="top")
     c = np.array([0.192, 0.192, 0.02])  # the cube's centre
     pairs = {

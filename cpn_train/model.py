@@ -29,7 +29,7 @@ import torch.nn.functional as F
 
 from cpn_data.config import ModelConfig
 
-HAND_FIT_FEATURES = 3  # numbers per pair of cpn_train.hand_fit (kept equal there)
+HAND_FIT_FEATURES = 3  # numbers per pair that cpn_train.hand_fit.HandFit returns
 
 
 def level_coordinate(u: torch.Tensor, stride: int) -> torch.Tensor:

@@ -9,6 +9,11 @@ paper profiles, on the CPU (``--threads`` torch threads) and on CUDA where
 available. The antipodal scorer (no network) is timed alongside, and a short
 study compares top_fraction 3 per mille with 3 percent.
 
+``--checkpoint PT`` (repeatable) times those models instead of the random
+networks, under the first of ``--profiles``: the side-by-side time of the
+shipped model and, say, one with the hand-fit input, whose numbers are part
+of the network time.
+
 ``--recall DIR`` instead measures recall on scene files: the default profile
 with the shipped checkpoint (``assets/cpn.pt``) on every ``tsdf/<n>`` of every
 scene (the scene's tray given as obstacles), and reports per object count and
@@ -20,6 +25,7 @@ their object count); otherwise synthetic TSDFs of random boxes, cylinders and
 spheres on a table, seen from above (tests/eval/synthetic.py).
 
     python bench/bench_detect.py [--scenes DIR] [--per-count 3] [--repeats 3] [--markdown]
+    python bench/bench_detect.py --scenes DIR --checkpoint A.pt --checkpoint B.pt [--markdown]
     python bench/bench_detect.py --recall DIR [--markdown]
 
 Prints one JSON document (and the Markdown table with --markdown).
@@ -126,9 +132,10 @@ def markdown(results: dict) -> str:
              "| smoothing | marching cubes | ray search | approach + collision | NMS | pairs | grasps |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results["runs"]:
+        scorer = r["scorer"] if r.get("checkpoint") in (None, "random") else f"{r['scorer']} ({Path(r['checkpoint']).name})"
         for n, row in r["by_count"].items():
             p = row["phases_ms_median"]
-            lines.append(f"| {r['profile']} | {r['device']} | {r['scorer']} | {n} | "
+            lines.append(f"| {r['profile']} | {r['device']} | {scorer} | {n} | "
                          f"{row['inference_ms']:.1f} / {row['inference_ms_median']:.1f} | "
                          f"{row['planning_ms']:.1f} / {row['planning_ms_median']:.1f} | {p['smoothing']:.1f} | "
                          f"{p['marching_cubes']:.1f} | {p['ray_search']:.1f} | {p['approach_collision']:.1f} | "
@@ -217,11 +224,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--markdown", action="store_true")
     ap.add_argument("--recall", type=Path, help="folder of scene files: the recall study instead of timing")
-    ap.add_argument("--checkpoint", type=Path, default=ROOT / "assets" / "cpn.pt", help="for --recall")
+    ap.add_argument("--checkpoint", type=Path, action="append",
+                    help="a trained model to time (repeatable; default: random networks), or for --recall "
+                         "(default assets/cpn.pt)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.recall:
-        rows = recall(args.recall, args.profiles.split(",")[0], args.checkpoint, args.devices.split(",")[0])
+        checkpoint = args.checkpoint[0] if args.checkpoint else ROOT / "assets" / "cpn.pt"
+        rows = recall(args.recall, args.profiles.split(",")[0], checkpoint, args.devices.split(",")[0])
         print(json.dumps({"scenes": str(args.recall), "threads": args.threads, "loadavg": os.getloadavg(),
                           "rows": rows}, indent=1))
         if args.markdown:
@@ -234,7 +244,8 @@ def main() -> None:
                "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
                "loadavg_start": os.getloadavg(), "runs": []}
     with tempfile.TemporaryDirectory() as tmp:
-        profiles = {p: load_config(ROOT / "configs" / f"{p}.toml") for p in args.profiles.split(",")}
+        names = args.profiles.split(",")[:1] if args.checkpoint else args.profiles.split(",")
+        profiles = {p: load_config(ROOT / "configs" / f"{p}.toml") for p in names}
         grids = {(c.tsdf.shape, c.tsdf.voxel_size, c.tsdf.origin) for c in profiles.values()}
         if len(grids) != 1:
             raise SystemExit("profiles with different TSDF grids: bench them one at a time (--profiles)")
@@ -243,10 +254,11 @@ def main() -> None:
             synthetic_scenes(cfg0, args.per_count, args.seed)
         labels, detectors = [], []
         for profile, cfg in profiles.items():
-            ckpt = random_checkpoint(cfg, Path(tmp) / profile)
+            ckpts = args.checkpoint or [random_checkpoint(cfg, Path(tmp) / profile)]
             for device in devices:
-                for name, scorer in (("cpn", CpnScorer(ckpt, device)), ("antipodal", AntipodalScorer())):
-                    labels.append({"profile": profile, "device": device, "scorer": name,
+                scorers = [("cpn", CpnScorer(c, device, cfg), str(c) if args.checkpoint else "random") for c in ckpts]
+                for name, scorer, ckpt in scorers + [("antipodal", AntipodalScorer(), None)]:
+                    labels.append({"profile": profile, "device": device, "scorer": name, "checkpoint": ckpt,
                                    "top_fraction": cfg.detect.top_fraction})
                     detectors.append(GraspDetector(scorer, cfg, device))
         t = time.perf_counter()

@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cpn_data.config import load_config, override  # noqa: E402
+from cpn_data.errors import CpnError  # noqa: E402
 from cpn_eval.clutter import evaluate  # noqa: E402
 from cpn_eval.detect import DEFAULT_CHECKPOINT  # noqa: E402
 
@@ -96,4 +97,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except CpnError as exc:  # a user's mistake (a settings clash in --out, a missing file): one line
+        sys.exit(f"error: {exc}")

@@ -48,6 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cpn_data.config import load_config  # noqa: E402
+from cpn_eval.detect import DEFAULT_CHECKPOINT  # noqa: E402
 from cpn_eval.detector import PHASES, GraspDetector  # noqa: E402
 from cpn_eval.scorers import AntipodalScorer, CpnScorer  # noqa: E402
 from cpn_eval.volume import Volume  # noqa: E402
@@ -132,7 +133,8 @@ def markdown(results: dict) -> str:
              "| smoothing | marching cubes | ray search | approach + collision | NMS | pairs | grasps |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results["runs"]:
-        scorer = r["scorer"] if r.get("checkpoint") in (None, "random") else f"{r['scorer']} ({Path(r['checkpoint']).name})"
+        named = r.get("checkpoint") not in (None, "random")
+        scorer = f"{r['scorer']} ({Path(r['checkpoint']).name})" if named else r["scorer"]
         for n, row in r["by_count"].items():
             p = row["phases_ms_median"]
             lines.append(f"| {r['profile']} | {r['device']} | {scorer} | {n} | "
@@ -230,7 +232,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.recall:
-        checkpoint = args.checkpoint[0] if args.checkpoint else ROOT / "assets" / "cpn.pt"
+        checkpoint = args.checkpoint[0] if args.checkpoint else DEFAULT_CHECKPOINT
         rows = recall(args.recall, args.profiles.split(",")[0], checkpoint, args.devices.split(",")[0])
         print(json.dumps({"scenes": str(args.recall), "threads": args.threads, "loadavg": os.getloadavg(),
                           "rows": rows}, indent=1))

@@ -117,6 +117,7 @@ class SceneConfig:
     min_pairs: int = 10  # skip a scene (leave out a tsdf/<n>) with fewer positives or negatives (in its own pairs)
     save_depth: bool = False  # store depth/clean and depth/noisy
     hand_spacing: float = 0.005  # hand check: other objects' mesh edges split to this (m); boxes grow by it / sqrt(3)
+    depth_rule: bool = True  # hand check at the detector's grasp depth (detect.table_clearance, detect.pad_margin)
     # tray (centred on the TSDF grid's x-y centre; its floor is the table top z = 0)
     tray_size: float = 0.384  # floor side (m)
     tray_depth: float = 0.1  # wall height (m)

@@ -57,13 +57,16 @@ class HandSweep:
     opening) cut the y axis into intervals, each with the table of the boxes
     that cover it, so a point needs one lookup per part.
 
-    num_angles: K; margin: inflation of every box (m) on all sides.
+    num_angles: K; margin: inflation of every box (m) on all sides; depth: the
+    hand moved back along the approach by this much (m; TCP frame z - depth),
+    the grasp depth of :class:`cpn_data.scene_labels.PullBack`.
     """
 
-    def __init__(self, num_angles: int, margin: float):
+    def __init__(self, num_angles: int, margin: float, depth: float = 0.0):
         self.k = int(num_angles)
         self.margin = float(margin)
-        self.parts, self.rho_max, self.phi_bins = _sweep_tables(self.k, round(self.margin, 6))
+        self.depth = float(depth)
+        self.parts, self.rho_max, self.phi_bins = _sweep_tables(self.k, round(self.margin, 6), round(self.depth, 6))
         self.words = -(-self.k // 64)
         # every point in a box lies in this y band, at any opening
         ends = [(p.edges[0] + min(0.0, p.side * gripper.MAX_WIDTH), p.edges[-1] + max(0.0, p.side * gripper.MAX_WIDTH))
@@ -169,10 +172,11 @@ class _PartTables:
         return np.searchsorted(self.edges, y, side="right") * stride + cell
 
 
-@lru_cache(maxsize=4)
-def _sweep_tables(num_angles: int, margin: float) -> tuple[list[_PartTables], float, int]:
-    """Tables of the palm and the fingers, rho_max (m) and the number of phi bins."""
+@lru_cache(maxsize=16)
+def _sweep_tables(num_angles: int, margin: float, depth: float = 0.0) -> tuple[list[_PartTables], float, int]:
+    """Tables of the palm and the fingers moved back by ``depth`` (m), rho_max (m) and the number of phi bins."""
     boxes, parts = gripper.hand_boxes(0.0), gripper.box_parts()
+    boxes[:, :, 2] -= depth
     nphi = PHI_BINS_PER_ANGLE * num_angles
     dphi = 2 * np.pi / nphi
     psi = (np.arange(nphi) + 0.5)[:, None] * dphi - 2 * np.pi * np.arange(num_angles)[None, :] / num_angles

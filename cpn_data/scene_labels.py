@@ -16,6 +16,17 @@
    then the mismatched ones; the scene's ``label_stats`` count the three for the
    labels of all its views.
 
+Grasp depth (``scene.depth_rule``): the hand takes the detector's grasp depth
+(:mod:`cpn_eval.poses`): where its lowest box corner at the closing line would
+lie less than ``detect.table_clearance`` above the table, the TCP moves back
+along the approach just far enough, at most the fingertips' reach past the TCP
+less ``detect.pad_margin`` (:class:`PullBack`, depths rounded up to
+``DEPTH_STEP``). The table and the other objects are checked with the hand
+there; the object's own free angles stay those of its labels (at the closing
+line: moving back takes the hand away from its own object). Without the rule, a
+pair low on an object whose fingertips would dip into the table is a collision
+negative, though the detector grasps it from a little further back.
+
 Hand check (exact geometry, not the TSDF): the other objects are their labelled
 meshes with every edge split to at most ``scene.hand_spacing`` = e; a pair's
 approach angle k collides when a vertex lies in a hand box inflated by
@@ -46,6 +57,7 @@ from cpn_data.store import ObjectLabels
 
 # An approach whose z component exceeds this points upwards: the hand would come from below the table top.
 APPROACH_MAX_Z = 0.0
+DEPTH_STEP = 0.0025  # m; grasp depths are rounded up to this (one hand check per distinct depth)
 
 
 @dataclass
@@ -106,10 +118,19 @@ def surface_mask(tsdf_clean: np.ndarray, grid: Grid, points: np.ndarray, thresho
 # ------------------------------------------------------------------ hand check
 
 
-def table_collisions(centres, g, e1, e2, openings, num_angles: int, table_z: float = 0.0) -> np.ndarray:
-    """(P, K) bool: some hand box corner lies below the table top at approach k (exact for boxes)."""
+def approach_z(e1, e2, num_angles: int) -> np.ndarray:
+    """(P, K) world z component of approach k = cos t_k e1 + sin t_k e2 of pairs with bases e1, e2 (P, 3)."""
     t = 2 * np.pi * np.arange(num_angles) / num_angles
-    zk = np.cos(t)[None] * e1[:, 2:3] + np.sin(t)[None] * e2[:, 2:3]  # (P, K) z of the approach
+    return np.cos(t)[None] * e1[:, 2:3] + np.sin(t)[None] * e2[:, 2:3]
+
+
+def hand_lowest(g, e1, e2, openings, num_angles: int) -> np.ndarray:
+    """(P, K) world z of the hand boxes' lowest corner at approach k, relative to the TCP (m, exact for boxes).
+
+    g, e1, e2: (P, 3) grasp vectors and approach bases; openings: (P,) m.
+    """
+    t = 2 * np.pi * np.arange(num_angles) / num_angles
+    zk = approach_z(e1, e2, num_angles)  # (P, K) z of the approach
     xk = np.cos(t)[None] * e2[:, 2:3] - np.sin(t)[None] * e1[:, 2:3]  # (P, K) z of the TCP x axis
     lowest = np.full(zk.shape, np.inf)
     side = gripper.PART_SIDE[gripper.box_parts()]
@@ -117,7 +138,49 @@ def table_collisions(centres, g, e1, e2, openings, num_angles: int, table_z: flo
         y = np.minimum((lo[1] + s * openings) * g[:, 2], (hi[1] + s * openings) * g[:, 2])  # (P,)
         z = np.minimum(lo[0] * xk, hi[0] * xk) + np.minimum(lo[2] * zk, hi[2] * zk) + y[:, None]
         lowest = np.minimum(lowest, z)
-    return centres[:, 2:3] + lowest < table_z
+    return lowest
+
+
+def table_collisions(centres, g, e1, e2, openings, num_angles: int, table_z: float = 0.0,
+                     depth: np.ndarray | None = None) -> np.ndarray:
+    """(P, K) bool: some hand box corner lies below the table top at approach k (exact for boxes).
+
+    depth: (P, K) grasp depths (m; the TCP moved back along approach k), zero when None.
+    """
+    low = centres[:, 2:3] + hand_lowest(g, e1, e2, openings, num_angles)
+    if depth is not None:
+        low = low - depth * approach_z(e1, e2, num_angles)  # moving back by d lifts the hand by -d z_k
+    return low < table_z
+
+
+@dataclass(frozen=True)
+class PullBack:
+    """The detector's grasp-depth rule for the label's hand boxes (module docstring).
+
+    clearance: the hand's lowest point is moved this far (m) above the table
+    top; max_depth: the farthest (m) the TCP moves back along the approach.
+    """
+
+    clearance: float
+    max_depth: float
+
+    @classmethod
+    def from_config(cls, cfg) -> "PullBack | None":
+        """The rule of ``cfg.detect``, or None where ``cfg.scene.depth_rule`` is off."""
+        if not cfg.scene.depth_rule:
+            return None
+        tips = float(gripper.part_bounds(0.0)[[gripper.LEFT, gripper.RIGHT], 1, 2].max())  # fingertips past the TCP
+        return cls(float(cfg.detect.table_clearance), max(0.0, tips - float(cfg.detect.pad_margin)))
+
+    def depths(self, centres, g, e1, e2, openings, num_angles: int, table_z: float = 0.0) -> np.ndarray:
+        """(P, K) grasp depth (m) at approach k: the least that lifts the hand to the clearance, rounded up to
+        DEPTH_STEP, at most max_depth; 0 where the hand clears already or moving back does not lift it."""
+        low = centres[:, 2:3] + hand_lowest(g, e1, e2, openings, num_angles)
+        down = -approach_z(e1, e2, num_angles)  # how much moving back lifts the hand, per metre
+        need = (table_z + self.clearance - low) / np.maximum(down, 1e-9)
+        need = np.where((need > 0) & (down > 1e-9), need, 0.0)
+        steps = np.ceil(np.round(need / DEPTH_STEP, 6))  # the rounding keeps an exact multiple where it is
+        return np.minimum(steps * DEPTH_STEP, self.max_depth)
 
 
 def wall_points(tray, spacing: float) -> np.ndarray:
@@ -179,30 +242,33 @@ def mismatched_pairs(rng: np.random.Generator, p1, g, n1, pool, pool_normals, co
 
 
 def scene_free(objects: list[SceneObject], cat: dict, owner: np.ndarray, idx: np.ndarray, tray, scene_cfg,
-               width_margin: float, K: int) -> np.ndarray:
+               width_margin: float, K: int, pull_back: PullBack | None = None) -> np.ndarray:
     """(len(idx), K) bool: approach k of pair idx[i] is free on its object, not from below, and clear of the scene.
 
-    cat: the objects' world pairs concatenated (:func:`world_pairs`); owner: (M,) object of each pair.
+    cat: the objects' world pairs concatenated (:func:`world_pairs`); owner: (M,) object of each pair;
+    pull_back: the grasp depth of the hand checked against the table, tray and other objects (none: zero).
     """
     p1, p2 = cat["p1"][idx], cat["p2"][idx]
     c = 0.5 * (p1 + p2)
     g = normalize(p2 - p1)
     e1, e2 = cat["e1"][idx], cat["e2"][idx]
     openings = np.minimum(np.linalg.norm(p2 - p1, axis=1) + width_margin, gripper.MAX_WIDTH)
-    t = 2 * np.pi * np.arange(K) / K
-    approach_z = np.cos(t)[None] * e1[:, 2:3] + np.sin(t)[None] * e2[:, 2:3]
-    free = cat["free"][idx] & (approach_z <= APPROACH_MAX_Z)
+    free = cat["free"][idx] & (approach_z(e1, e2, K) <= APPROACH_MAX_Z)
+    depth = np.zeros(free.shape) if pull_back is None else pull_back.depths(c, g, e1, e2, openings, K)
+    free &= ~table_collisions(c, g, e1, e2, openings, K, depth=depth)
     spacing = scene_cfg.hand_spacing
-    sweep = HandSweep(K, spacing / np.sqrt(3.0))  # every face point lies this close to a vertex of the split mesh
-    free &= ~table_collisions(c, g, e1, e2, openings, K)
+    margin = spacing / np.sqrt(3.0)  # every face point lies this close to a vertex of the split mesh
     # cheapest first; only pairs with an angle still free go on to the next obstacle
     obstacles = [o.obstacle_points(spacing) for o in objects]
     stages = [(wall_points(tray, spacing / np.sqrt(1.5)), None)] if tray is not None else []
     stages.append((np.concatenate(obstacles), np.concatenate([np.full(len(v), i) for i, v in enumerate(obstacles)])))
     for points, point_owner in stages:
-        live = np.flatnonzero(free.any(axis=1))
-        free[live] &= ~sweep.collisions(c[live], g[live], e1[live], e2[live], openings[live], points,
-                                        owner[idx][live], point_owner)
+        for d in np.unique(depth[free]):  # one sweep per grasp depth still in play; it answers that depth's angles
+            at_d = free & (depth == d)
+            live = np.flatnonzero(at_d.any(axis=1))
+            hit = HandSweep(K, margin, d).collisions(c[live], g[live], e1[live], e2[live], openings[live], points,
+                                                     owner[idx][live], point_owner)
+            free[live] &= ~(hit & at_d[live])
     return free
 
 
@@ -240,13 +306,14 @@ def _pairs_in_view(objects, cat, owner, visible, graspable, free, grid, scene_cf
 
 
 def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, tray, scene_cfg, width_margin: float,
-                rng: np.random.Generator, clean_views: dict | None = None) -> dict:
+                rng: np.random.Generator, clean_views: dict | None = None, pull_back: PullBack | None = None) -> dict:
     """Positive and negative pairs of a settled scene.
 
     objects: the settled objects; tsdf_clean: (nx, ny, nz) noise-free TSDF of
     all views on ``grid``; tray: the :class:`cpn_data.simulation.Tray` (or None);
     width_margin: the hand opens to min(width + margin, MAX_WIDTH);
-    clean_views: {n: (nx, ny, nz) noise-free TSDF of the first n views}.
+    clean_views: {n: (nx, ny, nz) noise-free TSDF of the first n views};
+    pull_back: the grasp depth of the hand check (:meth:`PullBack.from_config`; none: zero).
     Returns pos (P, 2, 3), neg (Q, 2, 3) float64 world pairs (p1, p2), the
     positives' free approach masks ``pos_free`` (P, K) bool, ``pos_owner``
     and ``stats``, all filtered by ``tsdf_clean``; and ``views``: {n: the same
@@ -275,7 +342,7 @@ def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, 
     graspable = cat["label"] & cat["free"].any(axis=1)
     check = np.flatnonzero(np.logical_or.reduce(list(visible.values())) & graspable)
     free = np.zeros((len(owner), K), dtype=bool)
-    free[check] = scene_free(objects, cat, owner, check, tray, scene_cfg, width_margin, K)
+    free[check] = scene_free(objects, cat, owner, check, tray, scene_cfg, width_margin, K, pull_back)
     result = _pairs_in_view(objects, cat, owner, visible.pop(None), graspable, free, grid, scene_cfg, rng)
     result["stats"]["hand_margin"] = round(float(scene_cfg.hand_spacing / np.sqrt(3.0)), 5)
     m1, m2 = result["mismatched"]

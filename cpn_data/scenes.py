@@ -44,7 +44,7 @@ from cpn_data.collision import collision_file
 from cpn_data.config import Config, settings_diff
 from cpn_data.errors import CpnError, InputError
 from cpn_data.grid import Grid
-from cpn_data.scene_labels import SceneObject, label_scene
+from cpn_data.scene_labels import PullBack, SceneObject, label_scene
 from cpn_data.simulation import ObjectShape, Tray, World, drop_objects, place_packed
 from cpn_data.store import SceneData, read_labels, read_settings, write_scene
 from cpn_data.tsdf import TSDFVolume
@@ -281,7 +281,8 @@ def make_scene(job: SceneJob, index: int) -> tuple[SceneData, dict]:
     timing["fuse"] = time.perf_counter() - t
     t = time.perf_counter()
     grid = Grid.from_config(cfg.tsdf)
-    pairs = label_scene(objects, tsdf_clean, grid, scene_tray(cfg), sc, cfg.gripper.width_margin, rng, clean_views)
+    pairs = label_scene(objects, tsdf_clean, grid, scene_tray(cfg), sc, cfg.gripper.width_margin, rng, clean_views,
+                        PullBack.from_config(cfg))
     timing["label"] = time.perf_counter() - t
     pos, neg = pairs["pos"], pairs["neg"]
     too_few = lambda p: len(p["pos"]) < sc.min_pairs or len(p["neg"]) < sc.min_pairs  # noqa: E731
@@ -337,13 +338,19 @@ def _note_summary(path: Path, **keys) -> None:
 
 
 def _scene_differs(path: Path, cfg) -> list[str]:
-    """Differing tsdf and scene settings of a finished scene file (the sections that make it)."""
+    """Differing settings of a finished scene file: the sections that make it, and the labels' grasp depth."""
     keys = ("tsdf", "gripper", "scene")
     try:
         stored = read_settings(path, "scene")
     except InputError as exc:
         return [f"unreadable ({exc})"]
-    return settings_diff({k: stored.get(k, {}) for k in keys}, {k: cfg.to_dict()[k] for k in keys})
+    current = cfg.to_dict()
+    diff = settings_diff({k: stored.get(k, {}) for k in keys}, {k: current[k] for k in keys})
+    if cfg.scene.depth_rule:  # the hand check used these
+        depth_keys = ("table_clearance", "pad_margin")
+        diff += settings_diff({k: stored.get("detect", {}).get(k, "unset") for k in depth_keys},
+                              {k: current["detect"][k] for k in depth_keys}, "detect.")
+    return diff
 
 
 def _pairs_by_views(records: list[dict]) -> dict:

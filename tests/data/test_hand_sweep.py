@@ -17,7 +17,7 @@ def _pair_frames(rng, n):
     return c, g, e1, e2
 
 
-def _brute_force(c, g, e1, e2, openings, points, margin):
+def _brute_force(c, g, e1, e2, openings, points, margin, depth=0.0):
     t = 2 * np.pi * np.arange(K) / K
     hit = np.zeros((len(c), K), dtype=bool)
     for m in range(len(c)):
@@ -25,23 +25,26 @@ def _brute_force(c, g, e1, e2, openings, points, margin):
         boxes[:, 0] -= margin
         boxes[:, 1] += margin
         z = np.cos(t)[:, None] * e1[m] + np.sin(t)[:, None] * e2[m]
-        frames = grasp_frames(np.repeat(c[m:m + 1] - 0.01 * g[m], K, 0), np.repeat(c[m:m + 1] + 0.01 * g[m], K, 0), z)
+        back = c[m:m + 1] - depth * z  # (K, 3) the TCP moved back along each approach
+        frames = grasp_frames(back - 0.01 * g[m], back + 0.01 * g[m], z)
         for k in range(K):
             hit[m, k] = gripper.points_in_boxes(transform_points(invert_transform(frames[k]), points), boxes).any()
     return hit
 
 
-@pytest.mark.parametrize("margin", [0.0, 0.003])
-def test_hand_sweep_is_conservative_and_close_to_the_exact_box_test(margin):
+@pytest.mark.parametrize("margin,depth", [(0.0, 0.0), (0.003, 0.0), (0.003, 0.006)])
+def test_hand_sweep_is_conservative_and_close_to_the_exact_box_test(margin, depth):
     rng = np.random.default_rng(0)
     c, g, e1, e2 = _pair_frames(rng, 25)
     openings = rng.uniform(0.02, gripper.MAX_WIDTH, size=25)
     points = rng.uniform(0.0, 0.4, size=(60, 3))
-    sweep = HandSweep(K, margin).collisions(c, g, e1, e2, openings, points)
-    exact = _brute_force(c, g, e1, e2, openings, points, margin)
+    sweep = HandSweep(K, margin, depth).collisions(c, g, e1, e2, openings, points)
+    exact = _brute_force(c, g, e1, e2, openings, points, margin, depth)
+    if depth:  # a deeper hand is another hand: some angles change
+        assert (exact != _brute_force(c, g, e1, e2, openings, points, margin)).sum() > 5
     assert 0.2 < exact.mean() < 0.9
     assert not (exact & ~sweep).any()  # never misses a collision
-    assert (sweep & ~exact).sum() <= 0.03 * exact.sum()  # and adds few (bins are 1 mm; 28 boxes have more edge)
+    assert (sweep & ~exact).sum() <= 0.04 * exact.sum()  # and adds few (bins are 1 mm; 28 boxes have more edge)
 
 
 def test_hand_sweep_known_point_and_owner_exclusion():

@@ -8,8 +8,9 @@ from cpn_data.config import load_config, override
 from cpn_data.geometry import approach_basis, grasp_frames, invert_transform, make_transform, normalize, \
     random_rotation, transform_points
 from cpn_data.grid import Grid
-from cpn_data.scene_labels import SceneObject, label_scene, mismatched_pairs, surface_mask, \
-    table_collisions, world_pairs
+from cpn_data.hand_sweep import HandSweep
+from cpn_data.scene_labels import DEPTH_STEP, PullBack, SceneObject, label_scene, mismatched_pairs, scene_free, \
+    surface_mask, table_collisions, world_pairs
 from cpn_data.scenes import fuse, render_views, scene_tray
 from cpn_data.simulation import World
 from cpn_data.store import ObjectLabels
@@ -41,6 +42,71 @@ def test_table_collisions_known_heights():
     hit = table_collisions(c, g, e1, e2, np.array([0.05, 0.05]), K)
     assert not hit[0, 0] and hit[1, 0]  # straight down: fingertips just above / below the table top
     assert hit[:, K // 2].all()  # straight up: the palm is under the table
+
+
+def test_pull_back_takes_the_detectors_grasp_depth():
+    """The labels' depth rule (hand boxes) against the detector's (hand collision points), pair by pair."""
+    import torch
+
+    from cpn_eval.collision import HandPoints
+    from cpn_eval.poses import DepthRule
+
+    cfg = load_config()
+    rule = DepthRule(HandPoints(cfg.detect.collision_spacing), cfg.detect.table_clearance, cfg.detect.pad_margin)
+    pull = PullBack.from_config(cfg)
+    assert pull.max_depth == pytest.approx(rule.max_depth, abs=1e-6)  # 8.8 mm fingertips less the 2 mm pad margin
+    rng = np.random.default_rng(0)
+    n = 300
+    g = normalize(rng.normal(size=(n, 3)))
+    e1, e2 = approach_basis(g)
+    c = np.c_[rng.uniform(0.1, 0.3, (n, 2)), rng.uniform(0.0, 0.03, n)]  # centres up to 3 cm above the table
+    openings = rng.uniform(0.01, gripper.MAX_WIDTH, n)
+    depth = pull.depths(c, g, e1, e2, openings, K)
+    t = 2 * np.pi * np.arange(K) / K
+    z = np.cos(t)[None, :, None] * e1[:, None] + np.sin(t)[None, :, None] * e2[:, None]  # (n, K, 3)
+    frames = grasp_frames(np.repeat(c - 0.01 * g, K, 0), np.repeat(c + 0.01 * g, K, 0), z.reshape(-1, 3))
+    d_rule, ok = (a.numpy().reshape(n, K) for a in rule(torch.as_tensor(frames[:, :3, :3]),
+                                                        torch.as_tensor(np.repeat(c, K, 0)),
+                                                        torch.as_tensor(np.repeat(openings, K))))
+    down = z[..., 2] < 0
+    assert (depth[down] > 0).mean() > 0.3  # many of these need a depth
+    diff = (depth - d_rule)[down]
+    assert diff.min() > -1e-5 and diff.max() <= DEPTH_STEP + 1e-6  # the same depth, rounded up to a millimetre
+    clear = ~table_collisions(c, g, e1, e2, openings, K, depth=depth)
+    assert (clear == ok)[down].all()  # and the same verdict on the table
+    assert (depth[~down] == 0).all()
+
+
+def test_a_low_pair_is_free_at_the_pulled_back_depth_and_checked_there():
+    """A level pair 7 mm above the table: the fingertips (8.8 mm past the TCP) enter the table unless the hand
+    moves back, 5 mm; a lid just above the hand's top is clear of it at the closing line but not 5 mm further back."""
+    cfg = load_config()
+    pull = PullBack.from_config(cfg)
+    flat = box_labels("flat", [0.06, 0.06, 0.014], [((-0.03, 0, 0), (0.03, 0, 0), (-1, 0, 0), (1, 0, 0))])
+    lid = box_labels("lid", [0.02, 0.01, 0.01])
+    c = np.array([0.2, 0.2, 0.007])
+    flat_obj = SceneObject(flat, make_transform(np.eye(3), c))
+    lid_obj = SceneObject(lid, make_transform(np.eye(3), c + [-0.05, 0.0, 0.139]))  # bottom 13.4 cm above the pair
+
+    def free(objects, rule):
+        parts = [world_pairs(o) for o in objects]
+        cat = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+        owner = np.concatenate([np.full(len(p["p1"]), i) for i, p in enumerate(parts)])
+        return scene_free(objects, cat, owner, np.array([0]), None, cfg.scene, cfg.gripper.width_margin, K, rule)[0]
+
+    wp = world_pairs(flat_obj)
+    np.testing.assert_allclose(wp["e1"][0], [0, 0, -1], atol=1e-12)  # angle 0 comes straight down
+    assert not free([flat_obj], None).any()  # at the closing line every approach enters the table
+    alone = free([flat_obj], pull)
+    assert alone[0]  # moved back, straight down is free
+    opening = np.array([0.06 + cfg.gripper.width_margin])
+    g = normalize(wp["p2"][:1] - wp["p1"][:1])
+    depth = pull.depths(c[None], g, wp["e1"][:1], wp["e2"][:1], opening, K)
+    assert depth[0, 0] == pytest.approx(0.005)  # 8.8 - 7 + 2 mm clearance, rounded up to 2.5 mm steps
+    margin = cfg.scene.hand_spacing / np.sqrt(3.0)
+    lid_points = lid_obj.obstacle_points(cfg.scene.hand_spacing)
+    assert not HandSweep(K, margin).collisions(c[None], g, wp["e1"][:1], wp["e2"][:1], opening, lid_points)[0, 0]
+    assert not free([flat_obj, lid_obj], pull)[0]  # the lid is checked where the hand really goes
 
 
 def test_world_pairs_follow_the_pose_and_keep_the_approach_bits():

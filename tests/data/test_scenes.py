@@ -13,7 +13,7 @@ from cpn_data.geometry import grasp_frames, invert_transform, transform_points
 from cpn_data.grid import Grid, trilinear
 from cpn_data.labels import label_object
 from cpn_data.objects import resolve_objects
-from cpn_data.scene_labels import APPROACH_MAX_Z, SceneObject, wall_points, world_pairs
+from cpn_data.scene_labels import APPROACH_MAX_Z, DEPTH_STEP, PullBack, SceneObject, wall_points, world_pairs
 from cpn_data.scenes import make_scenes, object_shape, scene_tray, settle_scene, workspace_bounds
 
 NAMES = ["cube_040", "box_020x040x060", "cylinder_030x060", "block_channel_00", "cube_030"]
@@ -71,8 +71,9 @@ def test_scenes_are_written_with_the_documented_contents(cfg, reference):
         assert records[f"scene_{k:06d}"]["timing"]["label"] > 0
 
 
-def _exact_free(objects, i, p1, p2, tray, width_margin) -> list[int]:
-    """Approach angles of pair (p1, p2) of object i free in the scene, by the exact box test (no margin)."""
+def _exact_free(objects, i, p1, p2, tray, width_margin, pull_back) -> list[int]:
+    """Approach angles of pair (p1, p2) of object i free in the scene, by the exact box test (no margin), with the
+    hand moved back from the table as ``pull_back`` says (DEPTH_STEP rounding: the labels' depths)."""
     wp = world_pairs(objects[i])
     row = int(np.argmin(np.linalg.norm(wp["p1"] - p1, axis=1) + np.linalg.norm(wp["p2"] - p2, axis=1)))
     k = wp["free"].shape[1]
@@ -87,7 +88,13 @@ def _exact_free(objects, i, p1, p2, tray, width_margin) -> list[int]:
     others = others[np.linalg.norm(others - 0.5 * (p1 + p2), axis=1) < 0.2]  # the hand reaches < 0.17 m
     free = []
     for a in np.flatnonzero(wp["free"][row] & (z[:, 2] <= APPROACH_MAX_Z)):
-        if transform_points(frames[a], corners)[:, 2].min() < 0.0:
+        low, down = transform_points(frames[a], corners)[:, 2].min(), -z[a, 2]
+        if pull_back is not None and low < pull_back.clearance and down > 1e-9:
+            steps = np.ceil(round((pull_back.clearance - low) / down / DEPTH_STEP, 6))
+            depth = min(steps * DEPTH_STEP, pull_back.max_depth)
+            frames[a, :3, 3] -= depth * z[a]
+            low += depth * down
+        if low < 0.0:
             continue  # under the table
         if gripper.points_in_boxes(transform_points(invert_transform(frames[a]), others), boxes).any():
             continue
@@ -112,7 +119,8 @@ def test_saved_positives_lie_on_the_clean_surface_and_have_a_free_approach(cfg, 
             owners.append(int(np.argmin(d)))
         rng = np.random.default_rng(0)
         for m in rng.choice(len(pos), size=min(12, len(pos)), replace=False):
-            free = _exact_free(objects, owners[m], pos[m, 0], pos[m, 1], tray, cfg.gripper.width_margin)
+            free = _exact_free(objects, owners[m], pos[m, 0], pos[m, 1], tray, cfg.gripper.width_margin,
+                               PullBack.from_config(cfg))
             assert free, f"scene {k}: positive {m} has no collision-free approach"
 
 
@@ -294,3 +302,16 @@ def test_a_rerun_with_other_scene_settings_is_refused(cfg, labels_dir, reference
                                          r"\(1.0 before, 2.0 now\) \(2 finished item\(s\) differ\); pass --overwrite"):
         make_scenes(other, NAMES, labels_dir, out, 2, seed=SEED)
     assert make_scenes(cfg, NAMES, labels_dir, out, 2, seed=SEED)["skipped"] == 2
+
+
+def test_the_labels_grasp_depth_settings_count_as_scene_settings(cfg, labels_dir, reference, tmp_path):
+    import shutil
+
+    out = tmp_path / "again"
+    shutil.copytree(reference[0], out / "scenes")
+    deeper = override(cfg, **{"detect.pad_margin": 0.001})  # the hand check's pull-back reaches 1 mm further
+    with pytest.raises(InputError, match=r"detect.pad_margin \(0.002 before, 0.001 now\)"):
+        make_scenes(deeper, NAMES, labels_dir, out, 2, seed=SEED)
+    off = override(cfg, **{"scene.depth_rule": False, "detect.pad_margin": 0.001})
+    with pytest.raises(InputError, match=r"scene.depth_rule \(true before, false now\) \(2 finished"):
+        make_scenes(off, NAMES, labels_dir, out, 2, seed=SEED)

@@ -16,8 +16,9 @@ Up to ``--per-kind`` pairs of each kind per scene are grasped with the floating
 Panda hand of ``eval-clutter --robot hand`` (:func:`cpn_eval.grasping.execute_hand`),
 each in a freshly rebuilt world, at the most top-down free approach (for
 ``colliding``: the most top-down approach that clears the table) and the
-grasp depth of the rule. Prints one JSON object: per kind, trials, successes,
-the success rate and the failure reasons.
+grasp depth of the rule. A success is what that protocol counts as one: the
+hand stops at its first contact, closes, and lifts an object. Prints one JSON
+object: per kind, trials, successes, the success rate and the failure reasons.
 
 Usage: python bench/bench_label_trials.py --data OUT [--data OUT2 ...] --labels LABELS_DIR
        [--scenes N] [--per-kind K] [--seed S]

@@ -40,8 +40,8 @@ from cpn_data.config import load_config  # noqa: E402
 from cpn_data.errors import CpnError  # noqa: E402
 from cpn_data.geometry import matrix_to_quat, normalize  # noqa: E402
 from cpn_data.grid import Grid  # noqa: E402
-from cpn_data.scene_labels import (PullBack, SceneObject, approach_z, scene_free, surface_mask,  # noqa: E402
-                                   table_collisions, world_pairs)
+from cpn_data.scene_labels import (APPROACH_MAX_Z, PullBack, SceneObject, approach_z, scene_free,  # noqa: E402
+                                   scene_pairs, surface_mask, table_collisions)
 from cpn_data.scenes import load_object, object_shape, scene_tray  # noqa: E402
 from cpn_data.simulation import World  # noqa: E402
 from cpn_data.store import read_scene  # noqa: E402
@@ -53,11 +53,10 @@ KINDS = ("free", "pulled", "colliding")
 
 
 def pair_kinds(cfg, sc, objects, grid, tray):
-    """Visible pairs labelled 1 on their object: world pairs (dict of (M, ...)), kind (M,) index into KINDS,
-    the approach bits free with the rule (M, K) and the rule's depths (M, K) m."""
-    parts = [world_pairs(o) for o in objects]
-    cat = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    owner = np.concatenate([np.full(len(p["p1"]), i) for i, p in enumerate(parts)])
+    """Visible pairs labelled 1 on their object: world pairs (dict of (M, 3) p1, p2, e1, e2), kind (M,) index into
+    KINDS, the approach bits free with the rule (M, K), those clear of the table (M, K) and the rule's depths
+    (M, K) m."""
+    cat, owner = scene_pairs(objects)
     visible = (surface_mask(sc.tsdf_clean, grid, cat["p1"], cfg.scene.surface_threshold)
                & surface_mask(sc.tsdf_clean, grid, cat["p2"], cfg.scene.surface_threshold))
     idx = np.flatnonzero(visible & cat["label"] & cat["free"].any(axis=1))
@@ -72,8 +71,8 @@ def pair_kinds(cfg, sc, objects, grid, tray):
     openings = np.minimum(np.linalg.norm(p2 - p1, axis=1) + margin, gripper.MAX_WIDTH)
     centres, g = 0.5 * (p1 + p2), normalize(p2 - p1)
     depth = rule.depths(centres, g, e1, e2, openings, K)
-    clear = ~table_collisions(centres, g, e1, e2, openings, K, depth=depth) & (approach_z(e1, e2, K) <= 0.0)
-    return dict(p1=p1, p2=p2, e1=e1, e2=e2, owner=owner[idx]), kind, pulled, clear, depth
+    clear = ~table_collisions(centres, g, e1, e2, openings, K, depth=depth) & (approach_z(e1, e2, K) <= APPROACH_MAX_Z)
+    return dict(p1=p1, p2=p2, e1=e1, e2=e2), kind, pulled, clear, depth
 
 
 def grasp_of(pairs, m, angles, depth) -> Grasp | None:

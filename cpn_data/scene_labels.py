@@ -110,6 +110,13 @@ def world_pairs(obj: SceneObject) -> dict:
                 label=np.asarray(lab.label).astype(bool), free=lab.free())
 
 
+def scene_pairs(objects: list[SceneObject]) -> tuple[dict, np.ndarray]:
+    """The objects' world pairs (:func:`world_pairs`) concatenated, and (M,) the object index of each pair."""
+    parts = [world_pairs(o) for o in objects]
+    cat = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return cat, np.concatenate([np.full(len(p["p1"]), i) for i, p in enumerate(parts)])
+
+
 def surface_mask(tsdf_clean: np.ndarray, grid: Grid, points: np.ndarray, threshold: float) -> np.ndarray:
     """(N,) bool: |TSDF| < threshold at world points (N, 3) (trilinear; outside the grid fails)."""
     return np.abs(trilinear(tsdf_clean, grid.world_to_voxel(points), fill=-1.0)) < threshold
@@ -328,9 +335,7 @@ def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, 
     if len(ks) != 1:
         raise ValueError(f"label_scene: objects labelled with different approach_angles {sorted(ks)}")
     K = ks.pop()
-    parts = [world_pairs(o) for o in objects]
-    cat = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-    owner = np.concatenate([np.full(len(p["p1"]), i) for i, p in enumerate(parts)])
+    cat, owner = scene_pairs(objects)
     clean_views = dict(clean_views or {})
 
     def visible_in(volume):

@@ -10,7 +10,7 @@ from cpn_data.geometry import approach_basis, grasp_frames, invert_transform, ma
 from cpn_data.grid import Grid
 from cpn_data.hand_sweep import HandSweep
 from cpn_data.scene_labels import DEPTH_STEP, PullBack, SceneObject, label_scene, mismatched_pairs, scene_free, \
-    surface_mask, table_collisions, world_pairs
+    scene_pairs, surface_mask, table_collisions, world_pairs
 from cpn_data.scenes import fuse, render_views, scene_tray
 from cpn_data.simulation import World
 from cpn_data.store import ObjectLabels
@@ -89,9 +89,7 @@ def test_a_low_pair_is_free_at_the_pulled_back_depth_and_checked_there():
     lid_obj = SceneObject(lid, make_transform(np.eye(3), c + [-0.05, 0.0, 0.139]))  # bottom 13.4 cm above the pair
 
     def free(objects, rule):
-        parts = [world_pairs(o) for o in objects]
-        cat = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-        owner = np.concatenate([np.full(len(p["p1"]), i) for i, p in enumerate(parts)])
+        cat, owner = scene_pairs(objects)
         return scene_free(objects, cat, owner, np.array([0]), None, cfg.scene, cfg.gripper.width_margin, K, rule)[0]
 
     wp = world_pairs(flat_obj)

@@ -8,6 +8,7 @@ with ``--markdown``.
 
     python bench/bench_eval.py --suite hand --rounds 40 --workers 2 [--objects procedural-test] [--markdown]
     python bench/bench_eval.py --suite arm --rounds 20 --workers 2
+    python bench/bench_eval.py --suite table --num-objects 10 --only hand_pile --rounds 100   # fuller piles
 
 Suites: ``hand`` (VGN protocol: pile and packed, 5 objects, cpn / antipodal /
 random, clean depth), ``hand-noise`` (the same with Kinect noise), ``arm``
@@ -56,15 +57,20 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
     ap.add_argument("--config", default=None)
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_eval"))
+    ap.add_argument("--num-objects", type=int, default=None, help="Objects per round in every cell instead of "
+                    "the suite's own count (e.g. 10 for fuller piles)")
     ap.add_argument("--only", action="append", default=[], help="Run only cells whose name holds this text "
                     "(repeatable), e.g. hand_pile")
     ap.add_argument("--markdown", action="store_true")
     args = ap.parse_args()
     args.suite = args.suite or ["hand"]
+    if args.num_objects is not None and args.num_objects < 1:
+        ap.error(f"--num-objects must be a positive integer, got {args.num_objects}")
 
     rows = []
     for suite in args.suite:
         for robot, mode, n, scorer, noisy in SUITES[suite]:
+            n = args.num_objects or n
             cfg = override(load_config(args.config), **{"eval.robot": robot, "eval.mode": mode,
                                                         "eval.num_objects": [n], "eval.rounds": args.rounds})
             name = cell_name(robot, mode, n, scorer, noisy)

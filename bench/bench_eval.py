@@ -85,7 +85,8 @@ def main() -> None:
             times.sort()
             rows.append({"cell": name, "robot": robot, "mode": mode, "objects": n, "scorer": scorer,
                          "noise": noisy, **{k: s[k] for k in ("gsr", "gsr_without_joint_limit", "dr", "attempts",
-                                                             "successes", "rounds", "no_grasp_rounds", "failures")},
+                                                             "successes", "rounds", "no_grasp_rounds", "ends",
+                                                             "failures")},
                          "median_attempt_s": round(times[len(times) // 2], 2) if times else None,
                          "wall_s": round(time.perf_counter() - start, 1)})
             print(json.dumps(rows[-1]), file=sys.stderr)

@@ -67,15 +67,16 @@ def main() -> None:
     if args.num_objects is not None and args.num_objects < 1:
         ap.error(f"--num-objects must be a positive integer, got {args.num_objects}")
 
-    rows = []
+    rows, seen = [], set()
     for suite in args.suite:
         for robot, mode, n, scorer, noisy in SUITES[suite]:
             n = args.num_objects or n
             cfg = override(load_config(args.config), **{"eval.robot": robot, "eval.mode": mode,
                                                         "eval.num_objects": [n], "eval.rounds": args.rounds})
             name = cell_name(robot, mode, n, scorer, noisy)
-            if args.only and not any(o in name for o in args.only):
-                continue
+            if name in seen or (args.only and not any(o in name for o in args.only)):
+                continue  # a cell once, though --num-objects or two suites name it twice
+            seen.add(name)
             start = time.perf_counter()
             res = evaluate(cfg, args.objects, Path(args.out) / name, scorer=scorer,
                            checkpoint=args.checkpoint if scorer == "cpn" else None, noise_on=noisy,

@@ -255,6 +255,8 @@ class DetectConfig:
     #   above the table top (m) ...
     pad_margin: float = 0.002  # ... but the contacts stay at least this far (m) behind the fingertips
     collision_spacing: float = 0.005  # spacing (m) of the hand's collision points on its box faces
+    clearance: float = 0.0045  # hand points this close (m) to blocked voxels are near: poses with none go first
+    #   (the fused surface lies a voxel or so inside the true one)
     max_occupied: int = 0  # a pose with more hand points in blocked space (TSDF < 0 less speckle and doubtful
     #   space, the table, known obstacles) is dropped
     speckle_radius: int = 1  # never-observed voxels are judged by the 2^3-voxel blocks within this many blocks ...
@@ -271,7 +273,7 @@ class DetectConfig:
         _positive(self, "detect", "mc_step", "ray_steps", "ray_max", "top_fraction", "approaches", "max_top_pairs",
                   "collision_spacing", "pose_fraction", "nms_angle", "max_grasps", "doubt_distance")
         _nonnegative(self, "detect", "ray_min", "min_pairs", "max_occupied", "min_poses",
-                     "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius")
+                     "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius", "clearance")
         if self.speckle_radius > 1:  # cpn_eval.unknown packs two counts of a neighbourhood into one float32
             raise ConfigError(f"detect.speckle_radius must be 0 or 1, got {self.speckle_radius!r}")
         for name in ("speckle_unknown", "speckle_free"):

@@ -22,7 +22,8 @@ lie less than ``detect.table_clearance`` above the table, the TCP moves back
 along the approach just far enough, at most the fingertips' reach past the TCP
 less ``detect.pad_margin`` (:class:`PullBack`, depths rounded up to
 ``DEPTH_STEP``). The table and the other objects are checked with the hand
-there; the object's own free angles stay those of its labels (at the closing
+there, and a hand still less than the clearance above the table (a slanted
+approach, which moving back lifts too little) collides, as in the detector; the object's own free angles stay those of its labels (at the closing
 line: moving back takes the hand away from its own object). Without the rule, a
 pair low on an object whose fingertips would dip into the table is a collision
 negative, though the detector grasps it from a little further back.
@@ -262,7 +263,9 @@ def scene_free(objects: list[SceneObject], cat: dict, owner: np.ndarray, idx: np
     openings = np.minimum(np.linalg.norm(p2 - p1, axis=1) + width_margin, gripper.MAX_WIDTH)
     free = cat["free"][idx] & (approach_z(e1, e2, K) <= APPROACH_MAX_Z)
     depth = np.zeros(free.shape) if pull_back is None else pull_back.depths(c, g, e1, e2, openings, K)
-    free &= ~table_collisions(c, g, e1, e2, openings, K, depth=depth)
+    # with the rule, as in the detector, a hand that moving back cannot lift to the clearance collides
+    table_z = 0.0 if pull_back is None else pull_back.clearance - 1e-6
+    free &= ~table_collisions(c, g, e1, e2, openings, K, table_z=table_z, depth=depth)
     spacing = scene_cfg.hand_spacing
     margin = spacing / np.sqrt(3.0)  # every face point lies this close to a vertex of the split mesh
     # cheapest first; only pairs with an angle still free go on to the next obstacle

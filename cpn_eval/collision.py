@@ -8,10 +8,18 @@ TSDF < 0 (observed inside, or never observed and occluded: see
 as the tray's walls, given with the volume, inside the grid or not; a
 separating-axis test). A point in a never-observed voxel that
 :mod:`cpn_eval.unknown` calls speckle is free; one in a doubtful voxel is
-counted apart (**doubtful**). Other points outside the grid but above the
-table count as free (the grid is the workspace; nothing is known there).
+counted apart (**doubtful**). With a ``clearance`` (``detect.clearance``) a
+free or doubtful point within that distance of a blocked voxel is counted
+apart too (**near**): a fused surface lies a voxel or so inside the true one,
+and the hand's points are 5 mm apart, so a finger that passes a few
+millimetres from a blocked voxel may touch the real surface. The detector
+ranks poses by these points; it does not drop them. Other points outside
+the grid but above the table count as free (the grid is the workspace;
+nothing is known there).
 """
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -23,8 +31,11 @@ from cpn_data.gripper import LEFT, MAX_WIDTH, PALM, RIGHT, part_collision_points
 TABLE_Z = 0.0
 # Hand points transformed per chunk (bounds the memory of one step to ~100 MB).
 _CHUNK_POINTS = 2_000_000
-# Occupancy codes summed over a pose's points: blocked points count in the high bits, doubtful in the low.
-_BLOCKED, _DOUBTFUL, _SHIFT = 1 << 16, 1, 16
+# Occupancy codes summed over a pose's points: blocked points count in the high bits, near ones in the middle
+# bits, doubtful ones in the low bits (each count below 2^20 points).
+_SHIFT = 20
+_BLOCKED, _NEAR, _DOUBTFUL = 1 << (2 * _SHIFT), 1 << _SHIFT, 1
+_MASK = (1 << _SHIFT) - 1
 
 
 class HandPoints:
@@ -66,7 +77,11 @@ class OccupancyLookup:
     tsdf: (nx, ny, nz) float32; grid: its grid. speckle, doubtful: optional
     (nx, ny, nz) bool masks of never-observed voxels (:mod:`cpn_eval.unknown`)
     that are free and doubtful instead of blocked. obstacles: optional
-    :class:`Obstacles` (checked by :func:`count_hand_points`).
+    :class:`Obstacles` (checked by :func:`count_hand_points`). clearance:
+    metres; a free or doubtful voxel whose centre lies within it of a blocked
+    voxel's centre is **near** instead (:func:`grow_blocked`), except that
+    blocked voxels less than a voxel above the table top count for nothing
+    here: the table is exact (the rule below it), and so are the obstacles.
 
     The occupancy grid is padded by one voxel on every side; a point outside
     the grid reads the pad voxel it is clamped to, which is blocked exactly
@@ -76,15 +91,23 @@ class OccupancyLookup:
     """
 
     def __init__(self, tsdf: torch.Tensor, grid: Grid, speckle: torch.Tensor | None = None,
-                 doubtful: torch.Tensor | None = None, obstacles: "Obstacles | None" = None):
+                 doubtful: torch.Tensor | None = None, obstacles: "Obstacles | None" = None,
+                 clearance: float = 0.0):
         n = grid.shape
         z = grid.origin[2] + (torch.arange(-1, n[2] + 1, device=tsdf.device) + 0.5) * grid.voxel_size
-        occ = (z < TABLE_Z).expand(n[0] + 2, n[1] + 2, n[2] + 2).to(torch.int32) * _BLOCKED  # pad: below the table
-        inner = (tsdf < 0).to(torch.int32) * _BLOCKED
+        occ = (z < TABLE_Z).expand(n[0] + 2, n[1] + 2, n[2] + 2).to(torch.int64) * _BLOCKED  # pad: below the table
+        blocked = tsdf < 0
         if speckle is not None:
-            inner = torch.where(speckle, 0, inner)
+            blocked = blocked & ~speckle
+        if doubtful is not None:
+            blocked = blocked & ~doubtful
+        inner = blocked.to(torch.int64) * _BLOCKED
         if doubtful is not None:
             inner = torch.where(doubtful, _DOUBTFUL, inner)
+        if clearance > 0:  # near: within the clearance of a blocked voxel above the table
+            above = (z[1:-1] > TABLE_Z + grid.voxel_size)[None, None, :]
+            near = grow_blocked(blocked & above, clearance / grid.voxel_size) & ~blocked
+            inner = torch.where(near, _NEAR, inner)
         occ[1:-1, 1:-1, 1:-1] = inner
         self._occ = occ.reshape(-1)
         self.obstacles = obstacles
@@ -97,7 +120,8 @@ class OccupancyLookup:
         self.voxel_size = float(grid.voxel_size)
 
     def cells(self, cell: torch.Tensor) -> torch.Tensor:
-        """cell: (..., 3) points in voxel-cell units -> (...) int32 codes (2^16 blocked, 1 doubtful, 0 free)."""
+        """cell: (..., 3) points in voxel-cell units -> (...) int64 codes (2^40 blocked, 2^20 near, 1 doubtful,
+        0 free)."""
         c = torch.floor(cell).clamp_(min=self._lo, max=self._hi)
         flat = torch.matmul(c, self._strides).add_(self._offset).to(torch.int64)  # padded flat index
         return self._occ[flat]
@@ -105,6 +129,24 @@ class OccupancyLookup:
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
         """points: (..., 3) world, metres -> (...) bool blocked (obstacles not included)."""
         return self.cells((points - self.origin) / self.voxel_size) >= _BLOCKED
+
+
+def grow_blocked(blocked: torch.Tensor, radius: float) -> torch.Tensor:
+    """(nx, ny, nz) bool ``blocked`` grown by ``radius`` voxels: a voxel is blocked when a blocked voxel's
+    centre lies within ``radius`` voxel lengths of its own (a ball of whole-voxel offsets; 1.5 takes the 6
+    face and 12 edge neighbours). Below 1 it is returned as it is."""
+    r = int(np.floor(radius + 1e-9))
+    if r < 1:
+        return blocked
+    n = blocked.shape
+    padded = torch.nn.functional.pad(blocked[None, None].to(torch.uint8), (r,) * 6)[0, 0].bool()
+    out = blocked.clone()
+    for i in range(-r, r + 1):
+        for j in range(-r, r + 1):
+            for k in range(-r, r + 1):
+                if 0 < i * i + j * j + k * k <= radius * radius + 1e-6:
+                    out |= padded[r + i:r + i + n[0], r + j:r + j + n[1], r + k:r + k + n[2]]
+    return out
 
 
 class Obstacles:
@@ -164,16 +206,25 @@ def _part_box(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return 0.5 * (lo + hi), 0.5 * (hi - lo) + 1e-4
 
 
+class HandCounts(NamedTuple):
+    """(M,) int64 hand points per pose: blocked, doubtful, and near (within the lookup's clearance of a blocked
+    voxel, 0 without one)."""
+
+    blocked: torch.Tensor
+    doubtful: torch.Tensor
+    near: torch.Tensor
+
+
 def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: torch.Tensor, opening: torch.Tensor,
-                      limit: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Hand points in blocked and in doubtful space for each pose.
+                      limit: int | None = None) -> HandCounts:
+    """Hand points in blocked, doubtful and near space for each pose.
 
     T_world_tcp: (M, 4, 4) float32 TCP poses; opening: (M,) finger openings (m).
     limit: when given, the check goes in stages (fingers, the palm's half
     nearer the fingers, its far half, the obstacles) and each stage only sees
     the poses with at most ``limit`` blocked points so far, so counts above
-    ``limit`` are lower bounds (and so are those poses' doubtful counts).
-    Returns (blocked (M,), doubtful (M,)) int64.
+    ``limit`` are lower bounds (and so are those poses' other counts).
+    Returns :class:`HandCounts`.
     """
     vs = lookup.voxel_size
     R = T_world_tcp[:, :3, :3] / vs  # world rotation and voxel scaling in one
@@ -195,13 +246,13 @@ def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: to
     zero = torch.zeros_like(t)
     half = len(hand.palm) // 2
     for part in (hand.palm[:half], hand.palm[half:]):  # the palm's half nearer the fingers first
-        rows = all_rows if limit is None else all_rows[(n >> _SHIFT) <= limit]
+        rows = all_rows if limit is None else all_rows[(n >> (2 * _SHIFT)) <= limit]
         n[rows] += count(part, rows, zero)
-    blocked, doubtful = n >> _SHIFT, n & (_BLOCKED - 1)
+    blocked, near, doubtful = n >> (2 * _SHIFT), (n >> _SHIFT) & _MASK, n & _MASK
     if lookup.obstacles is not None and len(lookup.obstacles) and len(R):
         blocked = blocked + _obstacle_points(lookup.obstacles, hand, T_world_tcp, opening,
                                              all_rows if limit is None else all_rows[blocked <= limit])
-    return blocked, doubtful
+    return HandCounts(blocked, doubtful, near)
 
 
 def _obstacle_points(obstacles: Obstacles, hand: HandPoints, T: torch.Tensor, opening: torch.Tensor,
@@ -220,4 +271,4 @@ def _obstacle_points(obstacles: Obstacles, hand: HandPoints, T: torch.Tensor, op
 def count_occupied(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: torch.Tensor, opening: torch.Tensor,
                    limit: int | None = None) -> torch.Tensor:
     """(M,) int64 hand points in blocked space for each pose (:func:`count_hand_points` without the doubtful)."""
-    return count_hand_points(lookup, hand, T_world_tcp, opening, limit)[0]
+    return count_hand_points(lookup, hand, T_world_tcp, opening, limit).blocked

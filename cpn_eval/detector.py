@@ -15,12 +15,14 @@ program can wrap it:
    ``detect.min_pairs``, at most ``detect.max_top_pairs``), ``detect.approaches`` approach vectors spread over
    the arc that does not come from below the table, a grasp depth where the
    fingertips would touch the table (:mod:`cpn_eval.poses`), the hand's
-   collision points counted in blocked and doubtful space
+   collision points counted in blocked, doubtful and near space
    (:mod:`cpn_eval.collision`; known obstacles such as the tray's walls
    included); poses with at most ``detect.max_occupied`` blocked points are
    free, and the best ``detect.pose_fraction`` of the checked poses (at least
-   ``detect.min_poses``) by fewest doubtful points, then score, go on;
-4. non-maximum suppression over position and orientation.
+   ``detect.min_poses``), clear poses (no near point) first, then by fewest
+   doubtful points, then score, go on;
+4. non-maximum suppression over position and orientation, clear poses first,
+   then by score.
 """
 from __future__ import annotations
 
@@ -55,7 +57,9 @@ class Grasp:
     (at most MAX_WIDTH) before closing. score: the scorer's score in [0, 1].
     contacts: (2, 3) p1, p2, world frame (None: on the closing line through
     the TCP, as :attr:`contact_points` gives them). free_points: hand
-    collision points in free space; doubtful_points: in doubtful space.
+    collision points in free space; doubtful_points: in doubtful space;
+    near_points: free or doubtful but within ``detect.clearance`` of blocked
+    space (a pose with none is clear).
     """
 
     position: np.ndarray
@@ -65,6 +69,7 @@ class Grasp:
     free_points: int = 0
     contacts: np.ndarray | None = None
     doubtful_points: int = 0
+    near_points: int = 0
 
     @property
     def pose(self) -> np.ndarray:
@@ -188,13 +193,14 @@ class GraspDetector:
 
         # 4. non-maximum suppression, best score first
         t = time.perf_counter()
-        order = np.lexsort((p["a_z"], -p["free"], -p["score"]))
+        order = np.lexsort((p["a_z"], -p["free"], -p["score"], p["near"] > 0))
         p = {k: v[order] for k, v in p.items()}
         T = p["T"]
         kept = nms(T[:, :3, 3], T[:, :3, :3], d.nms_radius, math.radians(d.nms_angle), d.max_grasps)
         quats = matrix_to_quat(T[kept, :3, :3]) if len(kept) else np.zeros((0, 4))
         grasps = [Grasp(T[i, :3, 3].copy(), q, float(p["width"][i]), float(p["score"][i]), int(p["free"][i]),
-                        p["contacts"][i].copy(), int(p["doubtful"][i])) for i, q in zip(kept, quats)]
+                        p["contacts"][i].copy(), int(p["doubtful"][i]), int(p["near"][i]))
+                  for i, q in zip(kept, quats)]
         timings["nms"] = 1e3 * (time.perf_counter() - t)
         timings["total"] = 1e3 * (time.perf_counter() - start)
         counts["grasps"] = len(grasps)
@@ -202,15 +208,15 @@ class GraspDetector:
 
     def _poses(self, volume: Volume, contacts: Contacts, scores: torch.Tensor, unknown: UnknownSpace,
                obstacles: Obstacles | None, counts: dict) -> dict:
-        """Collision-free poses of the best pairs, as numpy arrays: T (M, 4, 4), width, score, free and doubtful
-        points, contacts (M, 2, 3), approach z. Fills ``counts`` (top_pairs, poses, deep_poses, free_poses,
+        """Collision-free poses of the best pairs, as numpy arrays: T (M, 4, 4), width, score, free, doubtful and
+        near points, contacts (M, 2, 3), approach z. Fills ``counts`` (top_pairs, poses, deep_poses, free_poses,
         kept_poses)."""
         d = self.cfg.detect
         device = scores.device
         hand, depth_rule = self._hand(device)
         counts.update(top_pairs=0, poses=0, deep_poses=0, free_poses=0, kept_poses=0)
         out = {"T": np.zeros((0, 4, 4)), "width": np.zeros(0), "score": np.zeros(0), "free": np.zeros(0, np.int64),
-               "doubtful": np.zeros(0, np.int64), "contacts": np.zeros((0, 2, 3)), "a_z": np.zeros(0)}
+               "doubtful": np.zeros(0, np.int64), "near": np.zeros(0, np.int64), "contacts": np.zeros((0, 2, 3)), "a_z": np.zeros(0)}
         if len(contacts) == 0:
             return out
 
@@ -237,26 +243,29 @@ class GraspDetector:
         T[:, :3, 3] = (centre - depth[:, None] * R[:, :, 2]).float()
         T[:, 3, 3] = 1.0
 
-        # collision check: hand points in blocked (and doubtful) space
-        lookup = OccupancyLookup(contacts.tsdf, volume.grid, unknown.speckle, unknown.doubtful, obstacles)
-        blocked, doubtful = count_hand_points(lookup, hand, T, opening.float(), limit=d.max_occupied)
+        # collision check: hand points in blocked (and doubtful, and near) space
+        lookup = OccupancyLookup(contacts.tsdf, volume.grid, unknown.speckle, unknown.doubtful, obstacles,
+                                 clearance=d.clearance)
+        blocked, doubtful, near = count_hand_points(lookup, hand, T, opening.float(), limit=d.max_occupied)
         free_mask = blocked <= d.max_occupied
         n_checked = len(pair)
         counts.update(top_pairs=k, poses=n_checked, deep_poses=int((depth > 0).sum()))
-        T, pair, blocked, doubtful = T[free_mask], pair[free_mask], blocked[free_mask], doubtful[free_mask]
+        T, pair, blocked, doubtful, near = (T[free_mask], pair[free_mask], blocked[free_mask], doubtful[free_mask],
+                                            near[free_mask])
         counts["free_poses"] = len(pair)
         if len(pair) == 0:
             return out
 
-        # keep the top share of the checked poses by fewest doubtful points, then score, then the more top-down
+        # keep the top share of the checked poses: clear ones first, then by fewest doubtful points, then score,
+        # then the more top-down
         T = T.double().cpu().numpy()
-        doubtful = doubtful.cpu().numpy()
-        free = len(hand) - blocked.cpu().numpy() - doubtful
+        doubtful, near = doubtful.cpu().numpy(), near.cpu().numpy()
+        free = len(hand) - blocked.cpu().numpy() - doubtful - near
         score = best[pair].double().cpu().numpy()
         a_z = T[:, 2, 2]
-        order = np.lexsort((a_z, -score, doubtful))[:_count(d.pose_fraction, d.min_poses, n_checked)]
+        order = np.lexsort((a_z, -score, doubtful, near > 0))[:_count(d.pose_fraction, d.min_poses, n_checked)]
         counts["kept_poses"] = len(order)
         pair = pair.cpu().numpy()
         both = torch.stack([p1, p2], dim=1).cpu().numpy()  # (K, 2, 3)
         return {"T": T[order], "width": width.cpu().numpy()[pair][order], "score": score[order],
-                "free": free[order], "doubtful": doubtful[order], "contacts": both[pair][order], "a_z": a_z[order]}
+                "free": free[order], "doubtful": doubtful[order], "near": near[order], "contacts": both[pair][order], "a_z": a_z[order]}

@@ -16,8 +16,11 @@ the TCP moves back along the approach by the least depth d that lifts it there
 (d = (clearance - lowest z) / -z_z), at most ``max_depth`` = the fingertips'
 reach past the TCP less ``detect.pad_margin``, so the contacts stay on the pads
 (on a line parallel to the closing line, d further along z in the TCP frame).
-A pose whose hand still reaches below the table top, or whose hand base (the
-TCP moved back by HAND_DEPTH) lies below it, is dropped.
+A pose whose hand still lies less than ``table_clearance`` above the table top
+(a slanted approach, which moving back lifts too little), or whose hand base
+(the TCP moved back by HAND_DEPTH) lies below it, is dropped: the simulator
+counts a hand within about 2 mm of the table as touching it (the scene labels
+apply the same rule).
 """
 from __future__ import annotations
 
@@ -76,5 +79,5 @@ class DepthRule:
         depth = torch.where((low < TABLE_Z + self.clearance) & (down > 1e-9), need, torch.zeros_like(need))
         depth = depth.clamp(0.0, self.max_depth)
         base_z = centre[:, 2] - (depth + HAND_DEPTH) * R[:, 2, 2]
-        ok = (low + depth * down >= TABLE_Z) & (base_z >= TABLE_Z)
+        ok = (low + depth * down >= TABLE_Z + self.clearance - 1e-6) & (base_z >= TABLE_Z)
         return depth, ok

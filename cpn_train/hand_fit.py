@@ -84,7 +84,7 @@ class HandFit:
         T[:, :3, :3] = R.float()
         T[:, :3, 3] = (centre - depth[:, None] * R[:, :, 2]).float()
         T[:, 3, 3] = 1.0
-        blocked, doubtful = count_hand_points(lookup, hand, T, opening.float(), limit=0)  # exact where free
+        blocked, doubtful, _ = count_hand_points(lookup, hand, T, opening.float(), limit=0)  # exact where free
         free = ((blocked == 0) & ok).view(P, A)
         strict = free & (doubtful == 0).view(P, A)
         share = torch.where(free, doubtful.view(P, A).float() / len(hand), torch.ones_like(free, dtype=torch.float32))

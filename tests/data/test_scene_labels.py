@@ -72,8 +72,10 @@ def test_pull_back_takes_the_detectors_grasp_depth():
     assert (depth[down] > 0).mean() > 0.3  # many of these need a depth
     diff = (depth - d_rule)[down]
     assert diff.min() > -1e-5 and diff.max() <= DEPTH_STEP + 1e-6  # the same depth, rounded up to a millimetre
-    clear = ~table_collisions(c, g, e1, e2, openings, K, depth=depth)
-    assert (clear == ok)[down].all()  # and the same verdict on the table
+    clear = ~table_collisions(c, g, e1, e2, openings, K, table_z=pull.clearance - 1e-6, depth=depth)
+    assert (clear == ok)[down].all()  # and the same verdict on the table: the hand ends the clearance above it
+    lifted_too_little = ~ok & ~table_collisions(c, g, e1, e2, openings, K, depth=depth)
+    assert lifted_too_little[down].any()  # slanted approaches that end under 2 mm above the table are out
     assert (depth[~down] == 0).all()
 
 

@@ -3,7 +3,8 @@ import numpy as np
 import torch
 
 from cpn_data.gripper import PALM, collision_points, part_bounds
-from cpn_eval.collision import HandPoints, Obstacles, OccupancyLookup, count_hand_points, count_occupied
+from cpn_eval.collision import (HandPoints, Obstacles, OccupancyLookup, count_hand_points, count_occupied,
+                                 grow_blocked)
 from tests.eval.synthetic import cube_on_table, grid_for, tsdf_volume
 
 GRID = grid_for((64, 64, 48))
@@ -100,3 +101,51 @@ def test_obstacles_block_hand_points():
     turned = _pose((0.096, 0.096, 0.05), closing=(1.0, 0.0, 0.0))  # fingers along x: one reaches x = 0.16
     assert count_hand_points(walled, hand, turned, torch.tensor([0.06]))[0].item() == len(hand.palm) + len(hand.left)
     assert count_hand_points(walled, hand, turned, torch.tensor([0.06]), limit=0)[0].item() > 0
+
+
+def test_grow_blocked_takes_the_ball_of_whole_voxel_offsets():
+    blocked = torch.zeros((9, 9, 9), dtype=torch.bool)
+    blocked[4, 4, 4] = True
+    assert int(grow_blocked(blocked, 0.9).sum()) == 1  # under a voxel: unchanged
+    assert int(grow_blocked(blocked, 1.0).sum()) == 7  # the 6 face neighbours
+    grown = grow_blocked(blocked, 1.5)
+    assert int(grown.sum()) == 19  # and the 12 edge neighbours, not the 8 corners (1.73 voxels)
+    assert grown[5, 5, 4] and not grown[5, 5, 5] and not grown[6, 4, 4]
+    assert int(grow_blocked(blocked, 2.0).sum()) == 33  # 19 + the 8 corners + the 6 two voxels out
+
+
+def test_clearance_marks_points_near_surfaces_but_not_near_the_table():
+    cube = cube_on_table(0.04, GRID, (0.096, 0.096))
+    vs = GRID.voxel_size
+    pts = torch.tensor([[0.096 + 0.02 + 0.002, 0.096, 0.02],  # 2 mm beside a side face, in the next voxel
+                        [0.096 + 0.02 + 0.009, 0.096, 0.02],  # 9 mm beside it
+                        [0.01, 0.01, 0.002],  # 2 mm above the table
+                        [0.096, 0.096, 0.02]])  # inside the cube
+    grown = OccupancyLookup(cube.tensor(), cube.grid, clearance=1.5 * vs)
+    plain = OccupancyLookup(cube.tensor(), cube.grid)
+    near, blocked = 1 << 20, 1 << 40
+    cells = lambda look: look.cells((pts - look.origin) / vs).tolist()  # noqa: E731
+    assert cells(grown) == [near, 0, 0, blocked]
+    assert cells(plain) == [0, 0, 0, blocked]
+    assert grown(pts).tolist() == [False, False, False, True]  # near is not blocked
+    # a doubtful voxel within the clearance is near, a farther one stays doubtful
+    t = torch.ones((8, 8, 8))
+    t[2, 2, 2] = -1.0
+    doubtful = torch.zeros((8, 8, 8), dtype=torch.bool)
+    doubtful[3, 2, 2] = doubtful[6, 6, 6] = True
+    look = OccupancyLookup(t, grid_for((8, 8, 8), origin=(0.0, 0.0, 0.0)), doubtful=doubtful, clearance=1.5 * vs)
+    assert look.cells(torch.tensor([[3.5, 2.5, 2.5], [6.5, 6.5, 6.5], [4.5, 2.5, 2.5]])).tolist() == [near, 1, 0]
+
+
+def test_hand_counts_split_blocked_near_and_doubtful():
+    cube = cube_on_table(0.04, GRID, (0.096, 0.096))
+    hand = HandPoints(0.005)
+    look = OccupancyLookup(cube.tensor(), cube.grid, clearance=0.0045)
+    wide, snug, inside = (torch.tensor([o]) for o in (0.06, 0.045, 0.03))
+    T = _pose((0.096, 0.096, 0.02))
+    c = count_hand_points(look, hand, T, wide)
+    assert (c.blocked.item(), c.near.item(), c.doubtful.item()) == (0, 0, 0)  # fingers 10 mm off the faces
+    c = count_hand_points(look, hand, T, snug)
+    assert c.blocked.item() == 0 and c.near.item() > 0  # 2.5 mm off: near, not blocked
+    assert count_hand_points(OccupancyLookup(cube.tensor(), cube.grid), hand, T, snug).near.item() == 0
+    assert count_hand_points(look, hand, T, inside).blocked.item() > 20

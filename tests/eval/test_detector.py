@@ -242,3 +242,28 @@ def test_a_tray_wall_blocks_approaches_through_it():
     assert seen and all(in_walls(g) == 0 for g in seen)
     # closing across x (towards the wall) needs a finger between cube and wall: gone; along y stays
     assert any(abs(g.pose[0, 1]) > 0.9 for g in blind) and all(abs(g.pose[0, 1]) < 0.9 for g in seen)
+
+
+def test_clear_grasps_come_first_and_keep_the_hand_millimetres_from_every_object():
+    """A fused surface lies a voxel or so inside the true one: poses with hand points within the clearance of
+    blocked space rank after the clear ones, and the clear ones keep the fingers off the true surfaces."""
+    hand = HandPoints(0.0025)  # denser than the detector's own points
+    gaps = {0.0: [], CFG.detect.clearance: []}
+    for clearance in gaps:
+        d = dataclasses.replace(CFG.detect, top_fraction=1.0, max_top_pairs=10 ** 6, min_poses=300,
+                                clearance=clearance)
+        for seed in (3, 5):
+            vol, shapes = random_scene(6, np.random.default_rng(seed), GRID, view="top")
+            grasps = GraspDetector(AntipodalScorer(), dataclasses.replace(CFG, detect=d)).detect(vol).grasps
+            near = [g.near_points > 0 for g in grasps]
+            assert near == sorted(near)  # clear grasps first
+            if clearance == 0:
+                assert not any(near)
+            for g in grasps:
+                if g.near_points == 0:
+                    pts = hand.at_opening(min(g.width + CFG.gripper.width_margin, MAX_WIDTH)) @ g.pose[:3, :3].T
+                    gaps[clearance].append(np.minimum.reduce([s(pts + g.position) for s in shapes]).min())
+    assert CFG.detect.clearance == 0.0045
+    assert len(gaps[0.0]) >= 8 and len(gaps[CFG.detect.clearance]) >= 8
+    assert min(gaps[0.0]) < 0.001  # without it a finger passes within a millimetre of an object (or into it)
+    assert min(gaps[CFG.detect.clearance]) > 0.003

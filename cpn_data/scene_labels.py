@@ -23,8 +23,9 @@ along the approach just far enough, at most the fingertips' reach past the TCP
 less ``detect.pad_margin`` (:class:`PullBack`, depths rounded up to
 ``DEPTH_STEP``). The table and the other objects are checked with the hand
 there, and a hand still less than the clearance above the table (a slanted
-approach, which moving back lifts too little) collides, as in the detector; the object's own free angles stay those of its labels (at the closing
-line: moving back takes the hand away from its own object). Without the rule, a
+approach, which moving back lifts too little) collides, as in the detector;
+the object's own free angles stay those of its labels (at the closing line:
+moving back takes the hand away from its own object). Without the rule, a
 pair low on an object whose fingertips would dip into the table is a collision
 negative, though the detector grasps it from a little further back.
 

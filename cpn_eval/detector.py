@@ -216,7 +216,8 @@ class GraspDetector:
         hand, depth_rule = self._hand(device)
         counts.update(top_pairs=0, poses=0, deep_poses=0, free_poses=0, kept_poses=0)
         out = {"T": np.zeros((0, 4, 4)), "width": np.zeros(0), "score": np.zeros(0), "free": np.zeros(0, np.int64),
-               "doubtful": np.zeros(0, np.int64), "near": np.zeros(0, np.int64), "contacts": np.zeros((0, 2, 3)), "a_z": np.zeros(0)}
+               "doubtful": np.zeros(0, np.int64), "near": np.zeros(0, np.int64), "contacts": np.zeros((0, 2, 3)),
+               "a_z": np.zeros(0)}
         if len(contacts) == 0:
             return out
 
@@ -268,4 +269,5 @@ class GraspDetector:
         pair = pair.cpu().numpy()
         both = torch.stack([p1, p2], dim=1).cpu().numpy()  # (K, 2, 3)
         return {"T": T[order], "width": width.cpu().numpy()[pair][order], "score": score[order],
-                "free": free[order], "doubtful": doubtful[order], "near": near[order], "contacts": both[pair][order], "a_z": a_z[order]}
+                "free": free[order], "doubtful": doubtful[order], "near": near[order], "contacts": both[pair][order],
+                "a_z": a_z[order]}

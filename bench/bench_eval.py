@@ -4,7 +4,11 @@ Each cell (robot, mode, object count, scorer, noise) is one resumable
 evaluation in ``OUT/<cell>/`` with the same seed, so every scorer meets the
 same rounds (the same objects, poses and scales). Prints one JSON document
 with each cell's summary and wall time per attempt, and a Markdown table
-with ``--markdown``.
+with ``--markdown``. Where a run holds the cpn cell and a baseline cell of the
+same protocol, ``versus`` gives cpn's GSR and DR minus the baseline's, with
+95 % intervals from a bootstrap over the paired rounds
+(:func:`cpn_eval.eval_metrics.paired_difference`): an interval that holds 0
+means 100 rounds do not tell the two apart.
 
     python bench/bench_eval.py --suite hand --rounds 40 --workers 2 [--objects procedural-test] [--markdown]
     python bench/bench_eval.py --suite arm --rounds 20 --workers 2
@@ -31,6 +35,7 @@ from cpn_data.config import load_config, override  # noqa: E402
 from cpn_data.errors import CpnError  # noqa: E402
 from cpn_eval.clutter import evaluate  # noqa: E402
 from cpn_eval.detect import DEFAULT_CHECKPOINT  # noqa: E402
+from cpn_eval.eval_metrics import paired_difference  # noqa: E402
 
 SUITES = {
     "hand": [("hand", mode, 5, scorer, False) for mode in ("pile", "packed") for scorer in ("cpn", "antipodal", "random")],
@@ -45,6 +50,14 @@ SUITES = {
 
 def cell_name(robot, mode, n, scorer, noisy) -> str:
     return f"{robot}_{mode}_{n}_{scorer}_{'noisy' if noisy else 'clean'}"
+
+
+def _points(v: dict, key: str) -> str:
+    """'+1.2 (-0.5 to +2.9)': a paired difference and its interval in points of %."""
+    if v[key] is None:
+        return "-"
+    lo, hi = v[key + "_95"]
+    return f"{100 * v[key]:+.1f} ({100 * lo:+.1f} to {100 * hi:+.1f})"
 
 
 def main() -> None:
@@ -67,7 +80,7 @@ def main() -> None:
     if args.num_objects is not None and args.num_objects < 1:
         ap.error(f"--num-objects must be a positive integer, got {args.num_objects}")
 
-    rows, seen = [], set()
+    rows, seen, records = [], set(), {}
     for suite in args.suite:
         for robot, mode, n, scorer, noisy in SUITES[suite]:
             n = args.num_objects or n
@@ -81,7 +94,7 @@ def main() -> None:
             res = evaluate(cfg, args.objects, Path(args.out) / name, scorer=scorer,
                            checkpoint=args.checkpoint if scorer == "cpn" else None, noise_on=noisy,
                            workers=args.workers, seed=args.seed)
-            s = res["summary"]
+            s, records[name] = res["summary"], res["rounds"]
             times = [a["timing_ms"]["total"] / 1e3 for r in res["rounds"] for a in r["attempts"]]
             times.sort()
             rows.append({"cell": name, "robot": robot, "mode": mode, "objects": n, "scorer": scorer,
@@ -91,7 +104,16 @@ def main() -> None:
                          "median_attempt_s": round(times[len(times) // 2], 2) if times else None,
                          "wall_s": round(time.perf_counter() - start, 1)})
             print(json.dumps(rows[-1]), file=sys.stderr)
-    print(json.dumps({"objects": args.objects, "seed": args.seed, "cells": rows}, indent=1))
+    versus = []
+    for r in rows:
+        if r["scorer"] != "cpn":
+            continue
+        for other in ("antipodal", "random"):
+            name = cell_name(r["robot"], r["mode"], r["objects"], other, r["noise"])
+            if name in records:
+                versus.append({"cell": r["cell"], "against": name,
+                               **paired_difference(records[r["cell"]], records[name])})
+    print(json.dumps({"objects": args.objects, "seed": args.seed, "cells": rows, "versus": versus}, indent=1))
     if args.markdown:
         print("\n| robot | mode | objects | scorer | noise | rounds | attempts | GSR % | DR % | no-grasp rounds | "
               "failures | s / attempt (median) |")
@@ -102,6 +124,12 @@ def main() -> None:
             print(f"| {r['robot']} | {r['mode']} | {r['objects']} | {r['scorer']} | {'on' if r['noise'] else 'off'} | "
                   f"{r['rounds']} | {r['attempts']} | {pct(r['gsr'])} | {pct(r['dr'])} | {r['no_grasp_rounds']} | "
                   f"{fails} | {r['median_attempt_s']} |")
+        if versus:
+            print("\n| cell | against | paired rounds | GSR difference, points (95 %) | DR difference, points (95 %) |")
+            print("|---|---|---|---|---|")
+            for v in versus:
+                print(f"| {v['cell']} | {v['against']} | {v['rounds']} | {_points(v, 'gsr_diff')} | "
+                      f"{_points(v, 'dr_diff')} |")
 
 
 if __name__ == "__main__":

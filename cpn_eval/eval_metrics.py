@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from collections import Counter
 
+import numpy as np
+
 
 def _ratio(a: int, b: int) -> float | None:
     return round(a / b, 4) if b else None
@@ -37,6 +39,38 @@ def summarize(rounds: list[dict]) -> dict:
         "no_grasp_rounds": no_grasp_left,  # rounds that ended with no grasp while objects remained
         "no_grasp_share": _ratio(no_grasp_left, len(rounds)),
     }
+
+
+def paired_difference(a: list[dict], b: list[dict], samples: int = 2000, seed: int = 0) -> dict:
+    """GSR and DR of rounds ``a`` minus those of ``b``, with 95 % bootstrap intervals (fractions, not %).
+
+    Rounds are paired by their ``index``: with the same seed, round k of every
+    scorer starts from the same scene, so only rounds both lists hold count.
+    The bootstrap resamples those rounds (``samples`` times, with replacement)
+    and pools each resample as :func:`summarize` does, so a hard scene stays
+    hard for both sides. An interval that holds 0 means the rounds do not tell
+    the two apart. A figure with no attempts (or objects) on either side is None.
+    """
+    ia, ib = {int(r["index"]): r for r in a}, {int(r["index"]): r for r in b}
+    common = sorted(set(ia) & set(ib))
+    out = {"rounds": len(common), "samples": samples}
+
+    def counts(rounds):  # (R, 4): successes, attempts, removed, objects per round
+        return np.array([[sum(bool(x["success"]) for x in r["attempts"]), len(r["attempts"]),
+                          int(r["removed"]), int(r["objects"])] for r in rounds], float).reshape(-1, 4)
+
+    ca, cb = counts([ia[i] for i in common]), counts([ib[i] for i in common])
+    pick = np.random.default_rng(seed).integers(0, len(common), (samples, len(common))) if common else None
+    for name, num, den in (("gsr", 0, 1), ("dr", 2, 3)):
+        if not common or min(ca[:, den].sum(), cb[:, den].sum()) == 0:
+            out[f"{name}_diff"], out[f"{name}_diff_95"] = None, None
+            continue
+        out[f"{name}_diff"] = round(ca[:, num].sum() / ca[:, den].sum() - cb[:, num].sum() / cb[:, den].sum(), 4)
+        with np.errstate(invalid="ignore", divide="ignore"):  # a resample may draw only rounds without attempts
+            d = (ca[pick, num].sum(1) / ca[pick, den].sum(1)) - (cb[pick, num].sum(1) / cb[pick, den].sum(1))
+        lo, hi = np.nanpercentile(d, [2.5, 97.5])
+        out[f"{name}_diff_95"] = [round(float(lo), 4), round(float(hi), 4)]
+    return out
 
 
 def by_count(rounds: list[dict]) -> dict:

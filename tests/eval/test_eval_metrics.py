@@ -1,5 +1,7 @@
 """Clutter-removal figures from hand-made round records."""
-from cpn_eval.eval_metrics import by_count, summarize, table
+import numpy as np
+
+from cpn_eval.eval_metrics import by_count, paired_difference, summarize, table
 
 
 def _a(ok, reason=None):
@@ -38,3 +40,53 @@ def test_by_count_and_table():
 def test_empty_rounds_give_no_ratio():
     s = summarize([{"num_objects": 5, "objects": 5, "removed": 0, "end": "no_grasp", "attempts": []}])
     assert s["gsr"] is None and s["dr"] == 0.0 and s["no_grasp_rounds"] == 1
+
+
+def _round(index, wins, losses, removed=None, objects=5):
+    return {"index": index, "num_objects": objects, "objects": objects,
+            "removed": wins if removed is None else removed, "end": "cleared",
+            "attempts": [_a(True)] * wins + [_a(False, "slipped")] * losses}
+
+
+def test_paired_difference_of_identical_rounds_is_exactly_zero():
+    rounds = [_round(i, 3 + i % 3, i % 2) for i in range(20)]
+    d = paired_difference(rounds, rounds)
+    assert d["rounds"] == 20 and d["gsr_diff"] == 0.0 and d["gsr_diff_95"] == [0.0, 0.0]
+    assert d["dr_diff"] == 0.0 and d["dr_diff_95"] == [0.0, 0.0]
+
+
+def test_paired_difference_pools_like_summarize_and_pairs_by_index():
+    rng = np.random.default_rng(1)
+    a = [_round(i, int(rng.integers(3, 6)), int(rng.integers(0, 2))) for i in range(30)]
+    b = [_round(i, int(rng.integers(1, 5)), int(rng.integers(1, 4))) for i in range(30)]
+    d = paired_difference(a, b)
+    sa, sb = summarize(a), summarize(b)
+    assert abs(d["gsr_diff"] - (sa["gsr"] - sb["gsr"])) < 2e-4 and abs(d["dr_diff"] - (sa["dr"] - sb["dr"])) < 2e-4
+    lo, hi = d["gsr_diff_95"]
+    assert 0 < lo < d["gsr_diff"] < hi  # a clearly better side: the interval holds the estimate and not 0
+    # order does not matter, and rounds only one side holds are left out
+    extra = [_round(100, 0, 5)]
+    assert paired_difference(a[::-1] + extra, b) == d
+    assert paired_difference(a, b[:10])["rounds"] == 10
+
+
+def test_paired_interval_narrows_with_more_rounds_and_holds_zero_for_noise():
+    rng = np.random.default_rng(2)
+    a = [_round(i, int(rng.integers(2, 6)), int(rng.integers(0, 3))) for i in range(40)]
+    b = [_round(i, int(rng.integers(2, 6)), int(rng.integers(0, 3))) for i in range(40)]  # same law: noise only
+    d = paired_difference(a, b)
+    assert d["gsr_diff_95"][0] < 0 < d["gsr_diff_95"][1]
+    # the same rounds four times over: the interval about halves (1 / sqrt(4))
+    a4 = [dict(r, index=r["index"] + 40 * k) for k in range(4) for r in a]
+    b4 = [dict(r, index=r["index"] + 40 * k) for k in range(4) for r in b]
+    d4 = paired_difference(a4, b4)
+    width, width4 = (d["gsr_diff_95"][1] - d["gsr_diff_95"][0]), (d4["gsr_diff_95"][1] - d4["gsr_diff_95"][0])
+    assert abs(d4["gsr_diff"] - d["gsr_diff"]) < 1e-9 and 0.4 < width4 / width < 0.6
+
+
+def test_paired_difference_without_attempts_or_common_rounds():
+    empty = [{"index": 0, "num_objects": 5, "objects": 5, "removed": 0, "end": "no_grasp", "attempts": []}]
+    d = paired_difference(empty, [_round(0, 3, 1)])
+    assert d["gsr_diff"] is None and d["gsr_diff_95"] is None and d["dr_diff"] == -0.6
+    d = paired_difference([_round(0, 3, 1)], [_round(1, 3, 1)])
+    assert d["rounds"] == 0 and d["gsr_diff"] is None and d["dr_diff"] is None

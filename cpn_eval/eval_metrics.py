@@ -65,7 +65,7 @@ def paired_difference(a: list[dict], b: list[dict], samples: int = 2000, seed: i
         if not common or min(ca[:, den].sum(), cb[:, den].sum()) == 0:
             out[f"{name}_diff"], out[f"{name}_diff_95"] = None, None
             continue
-        out[f"{name}_diff"] = round(ca[:, num].sum() / ca[:, den].sum() - cb[:, num].sum() / cb[:, den].sum(), 4)
+        out[f"{name}_diff"] = round(float(ca[:, num].sum() / ca[:, den].sum() - cb[:, num].sum() / cb[:, den].sum()), 4)
         with np.errstate(invalid="ignore", divide="ignore"):  # a resample may draw only rounds without attempts
             d = (ca[pick, num].sum(1) / ca[pick, den].sum(1)) - (cb[pick, num].sum(1) / cb[pick, den].sum(1))
         lo, hi = np.nanpercentile(d, [2.5, 97.5])

@@ -52,6 +52,7 @@ def test_paired_difference_of_identical_rounds_is_exactly_zero():
     rounds = [_round(i, 3 + i % 3, i % 2) for i in range(20)]
     d = paired_difference(rounds, rounds)
     assert d["rounds"] == 20 and d["gsr_diff"] == 0.0 and d["gsr_diff_95"] == [0.0, 0.0]
+    assert type(d["gsr_diff"]) is float and type(d["gsr_diff_95"][0]) is float  # plain JSON numbers
     assert d["dr_diff"] == 0.0 and d["dr_diff_95"] == [0.0, 0.0]
 
 

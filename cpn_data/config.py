@@ -249,6 +249,8 @@ class DetectConfig:
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
     min_pairs: int = 32  # at least this many pairs go on, whatever the fraction ...
     max_top_pairs: int = 40  # ... and at most this many (each gets `approaches` poses to collision-check)
+    min_quality: float = 0.0  # pairs whose TSDF normals' antipodal quality is below this go to the top pairs
+    #   only when too few others are left (0: off; cpn_eval.scorers.antipodal_quality)
     approaches: int = 32  # approach vectors per pair, spread over the arc not coming from below the table
     max_approach_z: float = 0.0  # approach vectors' z component at most this (0: none pointing up)
     table_clearance: float = 0.002  # grasp depth: the TCP moves back until the hand's lowest point is this far
@@ -276,7 +278,7 @@ class DetectConfig:
                      "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius", "clearance")
         if self.speckle_radius > 1:  # cpn_eval.unknown packs two counts of a neighbourhood into one float32
             raise ConfigError(f"detect.speckle_radius must be 0 or 1, got {self.speckle_radius!r}")
-        for name in ("speckle_unknown", "speckle_free"):
+        for name in ("speckle_unknown", "speckle_free", "min_quality"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"detect.{name} must be in [0, 1], got {getattr(self, name)!r}")
         if self.ray_steps < 2 or not self.ray_min < self.ray_max:

@@ -40,6 +40,7 @@ from cpn_eval.collision import HandPoints, Obstacles, OccupancyLookup, count_han
 from cpn_eval.contacts import Contacts, sample_contacts, sync_device
 from cpn_eval.nms import nms
 from cpn_eval.poses import DepthRule, approach_arc
+from cpn_eval.scorers import antipodal_quality
 from cpn_eval.unknown import UnknownSpace, classify_unknown
 from cpn_eval.volume import Volume
 
@@ -221,9 +222,14 @@ class GraspDetector:
         if len(contacts) == 0:
             return out
 
-        # the best pairs
+        # the best pairs; with detect.min_quality, pairs whose TSDF normals lie further off the contact line go
+        # only where too few others are left
         k = min(_count(d.top_fraction, d.min_pairs, len(contacts)), max(d.max_top_pairs, d.min_pairs))
-        best, top = torch.topk(scores, k)
+        rank = scores
+        if d.min_quality > 0:
+            rank = scores + 2.0 * (antipodal_quality(contacts).to(scores.device) >= d.min_quality)
+        _, top = torch.topk(rank, k)
+        best = scores[top]
         p1, p2 = contacts.p1[top].double(), contacts.p2[top].double()
         width = torch.linalg.norm(p2 - p1, dim=-1)  # (K,)
         y = (p2 - p1) / width[:, None]

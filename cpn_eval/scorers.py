@@ -47,11 +47,20 @@ class AntipodalScorer:
     name = "antipodal"
 
     def score(self, tsdf: torch.Tensor, contacts: Contacts) -> torch.Tensor:
-        g = contacts.grasp_vector
-        c1 = -(contacts.n1 * g).sum(dim=-1)
-        c2 = (contacts.n2 * g).sum(dim=-1)
-        worst = torch.arccos(torch.minimum(c1, c2).clamp(-1.0, 1.0))  # the larger of the two angles
-        return (1.0 - worst / (math.pi / 2)).clamp(min=0.0, max=1.0)
+        return antipodal_quality(contacts)
+
+
+def antipodal_quality(contacts: Contacts) -> torch.Tensor:
+    """(N,) float32 in [0, 1]: 1 - (the larger angle between a normal and the contact line) / 90 deg.
+
+    The :class:`AntipodalScorer`'s score; the detector's ``detect.min_quality``
+    reads it whatever the scorer.
+    """
+    g = contacts.grasp_vector
+    c1 = -(contacts.n1 * g).sum(dim=-1)
+    c2 = (contacts.n2 * g).sum(dim=-1)
+    worst = torch.arccos(torch.minimum(c1, c2).clamp(-1.0, 1.0))  # the larger of the two angles
+    return (1.0 - worst / (math.pi / 2)).clamp(min=0.0, max=1.0)
 
 
 class RandomScorer:

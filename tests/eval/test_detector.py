@@ -267,3 +267,23 @@ def test_clear_grasps_come_first_and_keep_the_hand_millimetres_from_every_object
     assert len(gaps[0.0]) >= 8 and len(gaps[CFG.detect.clearance]) >= 8
     assert min(gaps[0.0]) < 0.001  # without it a finger passes within a millimetre of an object (or into it)
     assert min(gaps[CFG.detect.clearance]) > 0.003
+
+
+def test_min_quality_sends_pairs_with_slanted_normals_last(clutter):
+    """With detect.min_quality, a random scorer's grasps come only from pairs whose normals lie on the line."""
+    vol = clutter
+    q = 0.95
+    gated = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, min_quality=q))
+
+    def qualities(cfg):
+        grasps, _, contacts, _ = GraspDetector(RandomScorer(seed=5), cfg).detect(vol)
+        quality = AntipodalScorer().score(contacts.tsdf, contacts).numpy()
+        ends = torch.stack([contacts.p1, contacts.p2], dim=1).numpy()  # (N, 2, 3)
+        pick = [int(np.argmin(np.abs(ends - g.contacts[None]).sum(axis=(1, 2)))) for g in grasps]
+        return quality[pick], int((quality >= q).sum())
+
+    plain, _ = qualities(CFG)
+    kept, passing = qualities(gated)
+    assert passing > CFG.detect.max_top_pairs  # enough pairs pass to fill every top pair
+    assert len(kept) > 0 and (kept >= q).all()
+    assert (plain < q).any()  # without it, random scores do pick such pairs

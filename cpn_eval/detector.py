@@ -12,7 +12,8 @@ program can wrap it:
    opposite contacts;
 2. scoring (:mod:`cpn_eval.scorers`) on the TSDF as given: ``network`` time;
 3. approach selection: the best ``detect.top_fraction`` of the pairs (at least
-   ``detect.min_pairs``, at most ``detect.max_top_pairs``), ``detect.approaches`` approach vectors spread over
+   ``detect.min_pairs``, at most ``detect.max_top_pairs``; with ``detect.min_quality``, pairs whose normals'
+   antipodal quality is lower only where too few others pass), ``detect.approaches`` approach vectors spread over
    the arc that does not come from below the table, a grasp depth where the
    fingertips would touch the table (:mod:`cpn_eval.poses`), the hand's
    collision points counted in blocked, doubtful and near space

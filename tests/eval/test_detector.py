@@ -15,7 +15,7 @@ from cpn_data.gripper import MAX_WIDTH, hand_boxes
 from cpn_eval.collision import HandPoints, Obstacles
 from cpn_eval.detector import PHASES, Grasp, GraspDetector
 from cpn_eval.nms import rotation_distance
-from cpn_eval.scorers import AntipodalScorer, RandomScorer, make_scorer
+from cpn_eval.scorers import AntipodalScorer, RandomScorer, antipodal_quality, make_scorer
 from tests.eval.synthetic import box, cube_on_table, grid_for, lying_cylinder, random_scene, ring, tsdf_volume
 
 GRID = grid_for((64, 64, 48))
@@ -277,7 +277,7 @@ def test_min_quality_sends_pairs_with_slanted_normals_last(clutter):
 
     def qualities(cfg):
         grasps, _, contacts, _ = GraspDetector(RandomScorer(seed=5), cfg).detect(vol)
-        quality = AntipodalScorer().score(contacts.tsdf, contacts).numpy()
+        quality = antipodal_quality(contacts).numpy()
         ends = torch.stack([contacts.p1, contacts.p2], dim=1).numpy()  # (N, 2, 3)
         pick = [int(np.argmin(np.abs(ends - g.contacts[None]).sum(axis=(1, 2)))) for g in grasps]
         return quality[pick], int((quality >= q).sum())

@@ -251,6 +251,9 @@ class DetectConfig:
     max_top_pairs: int = 40  # ... and at most this many (each gets `approaches` poses to collision-check)
     min_quality: float = 0.0  # pairs whose TSDF normals' antipodal quality is below this go to the top pairs
     #   only when too few others are left (0: off; cpn_eval.scorers.antipodal_quality)
+    level_quality: float = 0.0  # the same for the pairs of level rays only (low vertices, low_height; 0: off)
+    quality_penalty: float = 2.0  # score taken off the pairs under min_quality or level_quality when the top
+    #   pairs are picked (1 or more: they go only where too few others are left)
     approaches: int = 32  # approach vectors per pair, spread over the arc not coming from below the table
     max_approach_z: float = 0.0  # approach vectors' z component at most this (0: none pointing up)
     table_clearance: float = 0.002  # grasp depth: the TCP moves back until the hand's lowest point is this far
@@ -275,10 +278,11 @@ class DetectConfig:
         _positive(self, "detect", "mc_step", "ray_steps", "ray_max", "top_fraction", "approaches", "max_top_pairs",
                   "collision_spacing", "pose_fraction", "nms_angle", "max_grasps", "doubt_distance")
         _nonnegative(self, "detect", "ray_min", "min_pairs", "max_occupied", "min_poses",
-                     "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius", "clearance")
+                     "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius", "clearance",
+                     "quality_penalty")
         if self.speckle_radius > 1:  # cpn_eval.unknown packs two counts of a neighbourhood into one float32
             raise ConfigError(f"detect.speckle_radius must be 0 or 1, got {self.speckle_radius!r}")
-        for name in ("speckle_unknown", "speckle_free", "min_quality"):
+        for name in ("speckle_unknown", "speckle_free", "min_quality", "level_quality"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"detect.{name} must be in [0, 1], got {getattr(self, name)!r}")
         if self.ray_steps < 2 or not self.ray_min < self.ray_max:

@@ -47,7 +47,8 @@ class Contacts:
     p1, p2: (N, 3) float32 world frame, metres (p1 the surface vertex, p2 the
     opposite contact). u1, u2: (N, 3) float32 continuous voxel coordinates of
     the same points. n1, n2: (N, 3) float32 outward unit normals (TSDF
-    gradient) at p1 and p2, world frame. vertices: (V, 3) float32 world and
+    gradient) at p1 and p2, world frame. level: (N,) bool, True where p2 came
+    from the level ray of a low vertex. vertices: (V, 3) float32 world and
     faces: (F, 3) int64: the marching-cubes surface (all vertices, for drawing).
     tsdf, smoothed: (nx, ny, nz) float32 input and smoothed TSDF. grid: the
     volume's :class:`cpn_data.grid.Grid`. timings_ms: smoothing, marching_cubes, ray_search.
@@ -65,6 +66,7 @@ class Contacts:
     smoothed: torch.Tensor  # (nx, ny, nz) float32 after Gaussian smoothing: the surface's source
     grid: Grid | None = None
     timings_ms: dict = field(default_factory=dict)
+    level: torch.Tensor | None = None  # (N,) bool; None where not recorded (pairs made elsewhere)
 
     def __len__(self) -> int:
         return int(self.p1.shape[0])
@@ -182,24 +184,26 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
     n1, ok = _unit(sample.gradient(u1))
     u1, n1 = u1[ok], n1[ok]
     ray = n1
+    level_ray = torch.zeros(len(u1), dtype=torch.bool, device=device)
     tilt = n1[:, 2].abs()
     low = (grid.origin[2] + (u1[:, 2] + 0.5) * vs < d.low_height) & (tilt > LEVEL_RAY_NZ[0]) & (tilt < LEVEL_RAY_NZ[1])
     if bool(low.any()):
         level, _ = _unit(n1[low] * n1.new_tensor([1.0, 1.0, 0.0]))
         u1, n1, ray = torch.cat([u1, u1[low]]), torch.cat([n1, n1[low]]), torch.cat([ray, level])
+        level_ray = torch.cat([level_ray, torch.ones(int(low.sum()), dtype=torch.bool, device=device)])
     s = torch.linspace(d.ray_min, d.ray_max, d.ray_steps, device=device) / vs  # (S,) voxels along the ray
     rays = u1[:, None, :] - ray[:, None, :] * s[None, :, None]  # (N, S, 3)
     val = sample(rays)  # (N, S)
     free = val >= 0
     first = torch.argmax(free.to(torch.uint8), dim=1)  # first free sample (0 if none)
     keep = (val[:, 0] < 0) & free.any(dim=1)
-    u1, n1, ray, val, first = u1[keep], n1[keep], ray[keep], val[keep], first[keep]
+    u1, n1, ray, val, first, level_ray = u1[keep], n1[keep], ray[keep], val[keep], first[keep], level_ray[keep]
     rows = torch.arange(len(first), device=device)
     v0, v1 = val[rows, first - 1], val[rows, first]  # bracket: v0 < 0 <= v1
     depth = s[first - 1] + (v0 / (v0 - v1)) * (s[first] - s[first - 1])  # voxels
     u2 = u1 - ray * depth[:, None]
     n2, ok = _unit(sample.gradient(u2))
-    u1, u2, n1, n2 = u1[ok], u2[ok], n1[ok], n2[ok]
+    u1, u2, n1, n2, level_ray = u1[ok], u2[ok], n1[ok], n2[ok], level_ray[ok]
     p1 = origin + (u1 + 0.5) * vs
     p2 = origin + (u2 + 0.5) * vs
     sync_device(device)
@@ -207,4 +211,4 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
 
     vertices = (np.asarray(grid.origin) + (verts + 0.5) * vs).astype(np.float32)
     return Contacts(p1=p1, p2=p2, u1=u1, u2=u2, n1=n1, n2=n2, vertices=vertices, faces=faces,
-                    tsdf=raw, smoothed=smoothed, grid=grid, timings_ms=timings)
+                    tsdf=raw, smoothed=smoothed, grid=grid, timings_ms=timings, level=level_ray)

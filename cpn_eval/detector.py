@@ -12,8 +12,9 @@ program can wrap it:
    opposite contacts;
 2. scoring (:mod:`cpn_eval.scorers`) on the TSDF as given: ``network`` time;
 3. approach selection: the best ``detect.top_fraction`` of the pairs (at least
-   ``detect.min_pairs``, at most ``detect.max_top_pairs``; with ``detect.min_quality``, pairs whose normals'
-   antipodal quality is lower only where too few others pass), ``detect.approaches`` approach vectors spread over
+   ``detect.min_pairs``, at most ``detect.max_top_pairs``; pairs whose normals' antipodal quality is under
+   ``detect.min_quality``, and pairs of level rays under ``detect.level_quality``, lose
+   ``detect.quality_penalty`` of their score here), ``detect.approaches`` approach vectors spread over
    the arc that does not come from below the table, a grasp depth where the
    fingertips would touch the table (:mod:`cpn_eval.poses`), the hand's
    collision points counted in blocked, doubtful and near space
@@ -223,12 +224,16 @@ class GraspDetector:
         if len(contacts) == 0:
             return out
 
-        # the best pairs; with detect.min_quality, pairs whose TSDF normals lie further off the contact line go
-        # only where too few others are left
+        # the best pairs; with detect.min_quality (detect.level_quality), pairs (of level rays) whose TSDF
+        # normals lie further off the contact line lose detect.quality_penalty of their score here
         k = min(_count(d.top_fraction, d.min_pairs, len(contacts)), max(d.max_top_pairs, d.min_pairs))
         rank = scores
-        if d.min_quality > 0:
-            rank = scores + 2.0 * (antipodal_quality(contacts).to(scores.device) >= d.min_quality)
+        if d.min_quality > 0 or (d.level_quality > 0 and contacts.level is not None):
+            quality = antipodal_quality(contacts).to(scores.device)
+            fails = quality < d.min_quality
+            if d.level_quality > 0 and contacts.level is not None:
+                fails |= contacts.level.to(scores.device) & (quality < d.level_quality)
+            rank = scores - d.quality_penalty * fails
         _, top = torch.topk(rank, k)
         best = scores[top]
         p1, p2 = contacts.p1[top].double(), contacts.p2[top].double()

@@ -287,3 +287,41 @@ def test_min_quality_sends_pairs_with_slanted_normals_last(clutter):
     assert passing > CFG.detect.max_top_pairs  # enough pairs pass to fill every top pair
     assert len(kept) > 0 and (kept >= q).all()
     assert (plain < q).any()  # without it, random scores do pick such pairs
+
+
+def test_level_quality_sends_only_slanted_level_ray_pairs_last(clutter):
+    """detect.level_quality gates the pairs of level rays only: a scorer that prefers them loses them to the
+    other pairs, which keep their own order whatever their quality."""
+    vol = clutter
+    q = 0.95
+
+    class Scorer:  # level-ray pairs first (or last), the rest at random
+        name = "level_first"
+
+        def __init__(self, level_weight):
+            self.level_weight = level_weight
+
+        def score(self, tsdf, contacts):
+            noise = torch.rand(len(contacts), generator=torch.Generator().manual_seed(7))
+            return (self.level_weight * contacts.level.float() + noise) / 2.0
+
+    def detect(level_weight, cfg):
+        grasps, _, contacts, _ = GraspDetector(Scorer(level_weight), cfg).detect(vol)
+        ends = torch.stack([contacts.p1, contacts.p2], dim=1).numpy()  # (N, 2, 3)
+        pick = [int(np.argmin(np.abs(ends - g.contacts[None]).sum(axis=(1, 2)))) for g in grasps]
+        return grasps, contacts.level.numpy()[pick], contacts
+
+    grasps, level, contacts = detect(1.0, CFG)
+    assert len(level) > 0 and level.all()  # without it, the preferred level pairs make every grasp
+    assert int(contacts.level.sum()) > 20 and (antipodal_quality(contacts)[contacts.level] < q).all()
+    axis = contacts.u2 - contacts.u1  # the flag marks the level rays of low vertices
+    assert (axis[contacts.level, 2].abs() < 1e-4).all() and (contacts.p1[contacts.level, 2] < CFG.detect.low_height).all()
+    gated = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, level_quality=q))
+    grasps, level, _ = detect(1.0, gated)
+    assert len(level) > 0 and not level.any()  # every level pair is under q here, so none is picked ...
+    last, _, _ = detect(-2.0, CFG)  # ... and the rest are the grasps of the same random order without them
+    assert [g.to_dict() for g in grasps] == [g.to_dict() for g in last]
+    assert (antipodal_quality(contacts)[~contacts.level] < q).sum() > 100  # plenty of other pairs are under q
+    soft = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, level_quality=q, quality_penalty=0.25))
+    _, level, _ = detect(1.0, soft)  # level pairs lose a quarter of their score: the best of them still go on
+    assert level.any() and not level.all()

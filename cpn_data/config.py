@@ -249,8 +249,8 @@ class DetectConfig:
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
     min_pairs: int = 32  # at least this many pairs go on, whatever the fraction ...
     max_top_pairs: int = 40  # ... and at most this many (each gets `approaches` poses to collision-check)
-    min_quality: float = 0.0  # pairs whose TSDF normals' antipodal quality is below this go to the top pairs
-    #   only when too few others are left (0: off; cpn_eval.scorers.antipodal_quality)
+    min_quality: float = 0.0  # pairs whose TSDF normals' antipodal quality is below this lose quality_penalty
+    #   of their score when the top pairs are picked (0: off; cpn_eval.scorers.antipodal_quality)
     level_quality: float = 0.0  # the same for the pairs of level rays only (low vertices, low_height; 0: off)
     quality_penalty: float = 2.0  # score taken off the pairs under min_quality or level_quality when the top
     #   pairs are picked (1 or more: they go only where too few others are left)

@@ -228,10 +228,11 @@ class GraspDetector:
         # normals lie further off the contact line lose detect.quality_penalty of their score here
         k = min(_count(d.top_fraction, d.min_pairs, len(contacts)), max(d.max_top_pairs, d.min_pairs))
         rank = scores
-        if d.min_quality > 0 or (d.level_quality > 0 and contacts.level is not None):
+        gate_level = d.level_quality > 0 and contacts.level is not None
+        if d.min_quality > 0 or gate_level:
             quality = antipodal_quality(contacts).to(scores.device)
             fails = quality < d.min_quality
-            if d.level_quality > 0 and contacts.level is not None:
+            if gate_level:
                 fails |= contacts.level.to(scores.device) & (quality < d.level_quality)
             rank = scores - d.quality_penalty * fails
         _, top = torch.topk(rank, k)

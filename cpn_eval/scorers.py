@@ -54,7 +54,7 @@ def antipodal_quality(contacts: Contacts) -> torch.Tensor:
     """(N,) float32 in [0, 1]: 1 - (the larger angle between a normal and the contact line) / 90 deg.
 
     The :class:`AntipodalScorer`'s score; the detector's ``detect.min_quality``
-    reads it whatever the scorer.
+    and ``detect.level_quality`` read it whatever the scorer.
     """
     g = contacts.grasp_vector
     c1 = -(contacts.n1 * g).sum(dim=-1)

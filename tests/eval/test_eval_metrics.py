@@ -91,3 +91,30 @@ def test_paired_difference_without_attempts_or_common_rounds():
     assert d["gsr_diff"] is None and d["gsr_diff_95"] is None and d["dr_diff"] == -0.6
     d = paired_difference([_round(0, 3, 1)], [_round(1, 3, 1)])
     assert d["rounds"] == 0 and d["gsr_diff"] is None and d["dr_diff"] is None
+
+
+def test_pooled_seeds_pair_rounds_within_each_seed_only(tmp_path):
+    """bench/bench_pooled.py: two seed folders whose rounds share indices pool into twice the rounds."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_pooled", Path(__file__).resolve().parents[2] / "bench" / "bench_pooled.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    outs = []
+    for seed, (wins, losses) in enumerate([(4, 0), (2, 2)]):  # seed 1's cpn rounds are worse
+        out = tmp_path / f"seed{seed}"
+        for cell, rounds in (("cpn", [_round(i, wins, losses) for i in range(3)]),
+                             ("base", [_round(i, 3, 1) for i in range(3)])):
+            folder = out / cell / "rounds"
+            folder.mkdir(parents=True)
+            for r in rounds:
+                (folder / f"round_{r['index']:06d}.json").write_text(json.dumps(r))
+        outs.append(out)
+    a, b = bench.pooled(outs, "cpn"), bench.pooled(outs, "base")
+    assert sorted(r["index"] for r in a) == [0, 1, 2, bench.OFFSET, bench.OFFSET + 1, bench.OFFSET + 2]
+    d = paired_difference(a, b)
+    assert d["rounds"] == 6 and abs(d["gsr_diff"] - (18 / 24 - 18 / 24)) < 1e-9  # 12/12 and 6/12 against 18/24
+    assert paired_difference(bench.pooled(outs[:1], "cpn"), bench.pooled(outs[:1], "base"))["gsr_diff"] == 0.25

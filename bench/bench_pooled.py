@@ -1,0 +1,56 @@
+"""Pooled clutter figures over several ``bench_eval.py`` runs (one ``--out`` folder per seed).
+
+Each cell is read from every OUT folder that holds it; round k of seed s is
+paired only with round k of the same seed (its index is offset per folder),
+so the paired bootstrap of :func:`cpn_eval.eval_metrics.paired_difference`
+resamples whole rounds across all the seeds. Prints one JSON document: each
+cell's pooled summary and, for every ``--cell A --against B``, A's GSR and DR
+minus B's with 95 % intervals (fractions, not %).
+
+    python bench/bench_pooled.py --out out_seed0 --out out_seed1 --out out_seed2 \\
+        --cell hand_packed_5_cpn_clean --against hand_packed_5_antipodal_clean
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from cpn_eval.clutter import read_records  # noqa: E402
+from cpn_eval.eval_metrics import paired_difference, summarize  # noqa: E402
+
+OFFSET = 10 ** 6  # round indices of the k-th OUT folder start at k * OFFSET
+
+
+def pooled(outs: list[Path], cell: str) -> list[dict]:
+    """Every finished round of ``cell`` in the ``outs`` folders, indices offset per folder."""
+    return [dict(r, index=k * OFFSET + int(r["index"]))
+            for k, out in enumerate(outs) for r in read_records(out / cell / "rounds")]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, action="append", required=True, help="a bench_eval --out folder (repeat)")
+    ap.add_argument("--cell", action="append", required=True, help="cell name, e.g. hand_packed_5_cpn_clean")
+    ap.add_argument("--against", action="append", required=True, help="the baseline cell of each --cell")
+    args = ap.parse_args()
+    if len(args.cell) != len(args.against):
+        ap.error(f"give one --against per --cell ({len(args.cell)} cells, {len(args.against)} baselines)")
+    for out in args.out:
+        if not out.is_dir():
+            ap.error(f"--out {out}: no such folder")
+    result = []
+    for cell, base in zip(args.cell, args.against):
+        a, b = pooled(args.out, cell), pooled(args.out, base)
+        if not a or not b:
+            ap.error(f"no finished rounds of {cell if not a else base} in the --out folders")
+        result.append({"cell": cell, "against": base, "summary": summarize(a), "against_summary": summarize(b),
+                       **paired_difference(a, b)})
+    print(json.dumps({"outs": [str(o) for o in args.out], "pairs": result}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

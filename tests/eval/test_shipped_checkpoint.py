@@ -34,6 +34,23 @@ def test_hand_fit_checkpoint_reads_the_hand_fit_and_beats_the_default_on_validat
     assert meta["metrics"]["val_ap"] > load_model(DEFAULT_CHECKPOINT)[1]["metrics"]["val_ap"] + 0.03
 
 
+# the default profile fine-tuned on scenes with the current labels (README: "Retrained on the current
+# labels"): not the default yet, since it scores the analytic cube below less surely
+CURRENT_LABELS_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_current_labels.pt")
+
+
+def test_current_labels_checkpoint_matches_default_profile_and_has_learned():
+    model, meta = load_model(CURRENT_LABELS_CHECKPOINT)
+    assert meta["model_config"] == load_config().model
+    # its validation scenes carry the depth rule and the table rule (6.6 % positive)
+    assert meta["metrics"]["val_ap"] > 0.72 and meta["metrics"]["val_balanced_ap"] > 0.96
+    # fine-tuned from the default: its weights are not the default's
+    base, _ = load_model(DEFAULT_CHECKPOINT)
+    moved = [float((a - b).abs().max()) for a, b in zip(model.state_dict().values(), base.state_dict().values())
+             if a.dtype.is_floating_point]
+    assert max(moved) > 1e-3
+
+
 @pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, HAND_FIT_CHECKPOINT], ids=["default", "hand_fit"])
 def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
     """Trained on fused scenes of procedural objects and primitives; an analytic 4 cm cube is new to it."""

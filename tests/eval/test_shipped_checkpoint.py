@@ -35,25 +35,24 @@ def test_hand_fit_checkpoint_reads_the_hand_fit_and_beats_the_default_on_validat
 
 
 # the default profile fine-tuned on scenes with the current labels (README: "Retrained on the current
-# labels"): not the default yet, since it scores the analytic cube below less surely
+# labels"): not the default yet, since it scores the analytic cube's pair across y only 0.58
 CURRENT_LABELS_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_current_labels.pt")
 
 
-def test_current_labels_checkpoint_matches_default_profile_and_has_learned():
+def test_current_labels_checkpoint_matches_default_profile_and_learnt_the_grasp_depth():
     model, meta = load_model(CURRENT_LABELS_CHECKPOINT)
     assert meta["model_config"] == load_config().model
     # its validation scenes carry the depth rule and the table rule (6.6 % positive)
     assert meta["metrics"]["val_ap"] > 0.72 and meta["metrics"]["val_balanced_ap"] > 0.96
-    # fine-tuned from the default: its weights are not the default's
-    base, _ = load_model(DEFAULT_CHECKPOINT)
-    moved = [float((a - b).abs().max()) for a, b in zip(model.state_dict().values(), base.state_dict().values())
-             if a.dtype.is_floating_point]
-    assert max(moved) > 1e-3
+    s, before = _cube_scores(CURRENT_LABELS_CHECKPOINT), _cube_scores(DEFAULT_CHECKPOINT)
+    assert s["across_x"] > 0.8 and s["top_to_side"] < 0.2 and s["across_x_low"] < 0.2
+    # contacts 8 mm up, which the grasp depth lets the hand take (it moves back), are no longer table
+    # collisions to it; the default, trained before the depth rule, still scores them low
+    assert before["across_x_8mm"] < 0.3 and s["across_x_8mm"] > before["across_x_8mm"] + 0.2
 
 
-@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, HAND_FIT_CHECKPOINT], ids=["default", "hand_fit"])
-def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
-    """Trained on fused scenes of procedural objects and primitives; an analytic 4 cm cube is new to it."""
+def _cube_scores(checkpoint) -> dict:
+    """The checkpoint's scores of named pairs on an analytic 4 cm cube resting on the table, seen from the top."""
     model, _ = load_model(checkpoint)
     vol = cube_on_table(0.04, view="top")
     c = np.array([0.192, 0.192, 0.02])  # the cube's centre
@@ -63,12 +62,19 @@ def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
         "diagonal": (c + [-0.02, -0.01, 0], c + [0.02, 0.012, 0.015]),  # not antipodal
         "top_to_side": (c + [0, 0, 0.02], c + [0.02, 0, -0.01]),  # normals 90 deg apart
         "across_x_low": (c + [-0.02, 0, -0.017], c + [0.02, 0, -0.017]),  # fingertips would hit the table
+        "across_x_8mm": (c + [-0.02, 0, -0.012], c + [0.02, 0, -0.012]),  # graspable with the grasp depth
     }
     u = torch.from_numpy(np.stack([vol.grid.world_to_voxel(np.array(p)) for p in pairs.values()]).astype(np.float32))
     tsdf = torch.as_tensor(np.asarray(vol.tsdf), dtype=torch.float32)
     fit = HandFit(model.cfg.hand_fit, load_config())(tsdf, vol.grid, u)[None] if model.cfg.hand_fit else None
     with torch.no_grad():
-        s = dict(zip(pairs, torch.sigmoid(model(tsdf[None, None], u[None], fit))[0].tolist()))
+        return dict(zip(pairs, torch.sigmoid(model(tsdf[None, None], u[None], fit))[0].tolist()))
+
+
+@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, HAND_FIT_CHECKPOINT], ids=["default", "hand_fit"])
+def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
+    """Trained on fused scenes of procedural objects and primitives; an analytic 4 cm cube is new to it."""
+    s = _cube_scores(checkpoint)
     assert s["across_x"] > 0.8 and s["across_y_high"] > 0.8
     assert s["diagonal"] < 0.5
     assert s["top_to_side"] < 0.2 and s["across_x_low"] < 0.2

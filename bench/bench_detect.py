@@ -12,7 +12,8 @@ study compares top_fraction 3 per mille with 3 percent.
 ``--checkpoint PT`` (repeatable) times those models instead of the random
 networks, under the first of ``--profiles``: the side-by-side time of the
 shipped model and, say, one with the hand-fit input, whose numbers are part
-of the network time.
+of the network time. ``--symmetries 1,4`` times each CPN with its scores
+averaged over 1 and over 4 of the grid's symmetries (``detect.symmetries``).
 
 ``--recall DIR`` instead measures recall on scene files: the default profile
 with the shipped checkpoint (``assets/cpn.pt``) on every ``tsdf/<n>`` of every
@@ -25,7 +26,7 @@ their object count); otherwise synthetic TSDFs of random boxes, cylinders and
 spheres on a table, seen from above (tests/eval/synthetic.py).
 
     python bench/bench_detect.py [--scenes DIR] [--per-count 3] [--repeats 3] [--markdown]
-    python bench/bench_detect.py --scenes DIR --checkpoint A.pt --checkpoint B.pt [--markdown]
+    python bench/bench_detect.py --scenes DIR --checkpoint A.pt --checkpoint B.pt [--symmetries 1,4] [--markdown]
     python bench/bench_detect.py --recall DIR [--markdown]
 
 Prints one JSON document (and the Markdown table with --markdown).
@@ -135,6 +136,7 @@ def markdown(results: dict) -> str:
     for r in results["runs"]:
         named = r.get("checkpoint") not in (None, "random")
         scorer = f"{r['scorer']} ({Path(r['checkpoint']).name})" if named else r["scorer"]
+        scorer += f", {r['symmetries']} symmetries" if r["scorer"] == "cpn" and r.get("symmetries", 1) > 1 else ""
         for n, row in r["by_count"].items():
             p = row["phases_ms_median"]
             lines.append(f"| {r['profile']} | {r['device']} | {scorer} | {n} | "
@@ -224,6 +226,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="detect calls per scene (interleaved rounds)")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--symmetries", default=None, metavar="K[,K2...]",
+                    help="time the CPN with its scores averaged over each of these symmetry counts (1, 2, 4, 8; "
+                         "default: the profile's detect.symmetries)")
     ap.add_argument("--markdown", action="store_true")
     ap.add_argument("--recall", type=Path, help="folder of scene files: the recall study instead of timing")
     ap.add_argument("--checkpoint", type=Path, action="append",
@@ -255,14 +260,18 @@ def main() -> None:
         scenes = file_scenes(args.scenes, args.per_count) if args.scenes else \
             synthetic_scenes(cfg0, args.per_count, args.seed)
         labels, detectors = [], []
+        asked = [int(k) for k in args.symmetries.split(",")] if args.symmetries else []
         for profile, cfg in profiles.items():
+            counts = asked or [cfg.detect.symmetries]
             ckpts = args.checkpoint or [random_checkpoint(cfg, Path(tmp) / profile)]
             for device in devices:
-                scorers = [("cpn", CpnScorer(c, device, cfg), str(c) if args.checkpoint else "random") for c in ckpts]
-                for name, scorer, ckpt in scorers + [("antipodal", AntipodalScorer(), None)]:
+                sym = [dataclasses.replace(cfg, detect=dataclasses.replace(cfg.detect, symmetries=k)) for k in counts]
+                scorers = [("cpn", CpnScorer(c, device, cs), str(c) if args.checkpoint else "random", cs)
+                           for c in ckpts for cs in sym]
+                for name, scorer, ckpt, cs in scorers + [("antipodal", AntipodalScorer(), None, cfg)]:
                     labels.append({"profile": profile, "device": device, "scorer": name, "checkpoint": ckpt,
-                                   "top_fraction": cfg.detect.top_fraction})
-                    detectors.append(GraspDetector(scorer, cfg, device))
+                                   "top_fraction": cfg.detect.top_fraction, "symmetries": cs.detect.symmetries})
+                    detectors.append(GraspDetector(scorer, cs, device))
         t = time.perf_counter()
         for label, rows in zip(labels, run(detectors, scenes, args.repeats)):
             results["runs"].append(dict(label, by_count=rows))

@@ -9,14 +9,15 @@ baseline, the friction-cone threshold of the labels, quality >= 1 - atan(mu) / 9
 on all pairs, at the data's own class balance, and on a balanced resample.
 
 Usage: python bench/bench_quality.py --data OUT [--data OUT2 ...] --checkpoint RUN/checkpoints/best.pt
-       [--split val|all] [--hand-fit A] [--markdown]
+       [--split val|all] [--hand-fit A] [--symmetries K] [--markdown]
 Prints one JSON object: all pairs, and per view count (tsdf/<n>) and per object
 count, and ``by_negative_kind``: which negatives the scorers mistake for
 positives. That needs the kind of each negative, which a scene file records
 only as counts for the labels of all its views (``label_stats``: collisions,
 then pairs labelled 0 on their object, then mismatched), so it covers the
 volumes that hold exactly those pairs (the volume of all the views); ``--split all`` scores every scene (scenes of held-out objects, say
-procedural-test), ``--split val`` the validation scenes of ``cpn train``'s split
+procedural-test), ``--symmetries K`` averages the CPN's scores over K of
+the grid's 8 turns and mirrors (:mod:`cpn_train.symmetry`), ``--split val`` the validation scenes of ``cpn train``'s split
 (give the same ``--data`` folders as the training run), ``--markdown`` also
 prints the table to stderr. With ``--hand-fit A``, or a model that reads the
 hand-fit numbers (:mod:`cpn_train.hand_fit`), ``hand_fit`` gives the AP of the
@@ -47,6 +48,7 @@ from cpn_train.checkpoint import load_model  # noqa: E402
 from cpn_train.dataset import scene_files, split_scenes  # noqa: E402
 from cpn_train.hand_fit import HandFit  # noqa: E402
 from cpn_train.metrics import average_precision, balanced_resample  # noqa: E402
+from cpn_train.symmetry import COUNTS, symmetric_scores  # noqa: E402
 
 CHUNK = 4096  # pairs per network call
 
@@ -62,15 +64,12 @@ def antipodal_scores(tsdf: np.ndarray, pairs: np.ndarray, cfg) -> np.ndarray:
     return (1 - worst / (math.pi / 2)).clamp(0, 1).numpy()
 
 
-@torch.no_grad()
-def cpn_scores(model, tsdf: np.ndarray, pairs: np.ndarray, fit: torch.Tensor | None = None) -> np.ndarray:
-    """(P,) CPN scores; fit: the pairs' (P, 3) hand-fit numbers, for a model with that input."""
-    feats = model.encode(torch.from_numpy(tsdf)[None, None])
-    out = []
-    for i in range(0, len(pairs), CHUNK):
-        u = torch.from_numpy(pairs[i:i + CHUNK].astype(np.float32))[None]
-        out.append(torch.sigmoid(model.classify(feats, u, fit[None, i:i + CHUNK] if model.cfg.hand_fit else None))[0])
-    return torch.cat(out).numpy()
+def cpn_scores(model, tsdf: np.ndarray, pairs: np.ndarray, fit: torch.Tensor | None = None,
+               symmetries: int = 1) -> np.ndarray:
+    """(P,) CPN scores, averaged over ``symmetries`` of the grid's symmetries (:mod:`cpn_train.symmetry`);
+    fit: the pairs' (P, 3) hand-fit numbers, for a model with that input."""
+    return symmetric_scores(model, torch.from_numpy(tsdf), torch.from_numpy(pairs.astype(np.float32)),
+                            fit if model.cfg.hand_fit else None, symmetries, chunk=CHUNK).numpy()
 
 
 def summary(scores: np.ndarray, labels: np.ndarray, threshold: float) -> dict:
@@ -146,11 +145,15 @@ def main() -> None:
     ap.add_argument("--hand-fit", type=int, default=0, metavar="A",
                     help="also report what the hand-fit numbers of A approaches alone tell (default: the model's "
                          "A when it reads them)")
+    ap.add_argument("--symmetries", type=int, choices=COUNTS, default=None,
+                    help="average the CPN's scores over this many of the grid's symmetries (default: the "
+                         "config's detect.symmetries)")
     ap.add_argument("--markdown", action="store_true", help="also print the table to stderr")
     args = ap.parse_args()
     args.data = args.data or [Path(__file__).resolve().parent.parent / "out" / "demo"]
     cfg = load_config(args.config)
     torch.set_num_threads(2)
+    symmetries = args.symmetries or cfg.detect.symmetries
     model, meta = load_model(args.checkpoint)
     approaches = model.cfg.hand_fit or args.hand_fit
     hand_fit = HandFit(approaches, cfg) if approaches else None
@@ -170,7 +173,7 @@ def main() -> None:
             labels.append(np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.uint8))
             fit = hand_fit(torch.from_numpy(tsdf), grid, torch.from_numpy(pairs.astype(np.float32))) \
                 if hand_fit is not None else None
-            cpn.append(cpn_scores(model, tsdf, pairs, fit))
+            cpn.append(cpn_scores(model, tsdf, pairs, fit, symmetries))
             free.append(fit[:, 0].numpy() if fit is not None else np.zeros(0))
             anti.append(antipodal_scores(tsdf, pairs, cfg))
             views.append(np.full(len(pairs), int(n)))
@@ -184,7 +187,7 @@ def main() -> None:
         return report(cpn[mask], anti[mask], labels[mask], anti_threshold)
 
     result = {"checkpoint": str(args.checkpoint), "epoch": meta["epoch"], "data": [str(d) for d in args.data],
-              "split": args.split, "scenes": len(scenes), "volumes": int(sum(len(scene_volume_keys(p)) for p in scenes)),
+              "split": args.split, "symmetries": symmetries, "scenes": len(scenes), "volumes": int(sum(len(scene_volume_keys(p)) for p in scenes)),
               "all": group(np.ones(len(labels), bool)),
               "by_views": {int(n): group(views == n) for n in np.unique(views)},
               "by_objects": {int(k): group(objects == k) for k in np.unique(objects)},

@@ -249,6 +249,8 @@ class DetectConfig:
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
     min_pairs: int = 32  # at least this many pairs go on, whatever the fraction ...
     max_top_pairs: int = 40  # ... and at most this many (each gets `approaches` poses to collision-check)
+    symmetries: int = 1  # the CPN's score of a pair averaged over this many of the grid's 8 symmetries
+    #   (1, 2, 4 or 8; cpn_train.symmetry): each costs one network pass
     min_quality: float = 0.0  # pairs whose TSDF normals' antipodal quality is below this lose quality_penalty
     #   of their score when the top pairs are picked (0: off; cpn_eval.scorers.antipodal_quality)
     level_quality: float = 0.0  # the same for the pairs of level rays only (low vertices, low_height; 0: off)
@@ -282,6 +284,8 @@ class DetectConfig:
                      "quality_penalty")
         if self.speckle_radius > 1:  # cpn_eval.unknown packs two counts of a neighbourhood into one float32
             raise ConfigError(f"detect.speckle_radius must be 0 or 1, got {self.speckle_radius!r}")
+        if self.symmetries not in (1, 2, 4, 8):
+            raise ConfigError(f"detect.symmetries must be 1, 2, 4 or 8, got {self.symmetries!r}")
         for name in ("speckle_unknown", "speckle_free", "min_quality", "level_quality"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"detect.{name} must be in [0, 1], got {getattr(self, name)!r}")

@@ -82,7 +82,9 @@ class CpnScorer:
     ``cpn_train.checkpoint.load_model``); device: where the model runs; cfg:
     the :class:`cpn_data.config.Config` whose ``detect`` and ``gripper``
     settings give a model with the hand-fit input its numbers
-    (:mod:`cpn_train.hand_fit`, on the contacts' grid); default the default profile.
+    (:mod:`cpn_train.hand_fit`, on the contacts' grid) and ``detect.symmetries``
+    the number of the grid's symmetries its scores are averaged over
+    (:func:`cpn_train.symmetry.symmetric_scores`); default the default profile.
     """
 
     name = "cpn"
@@ -100,11 +102,13 @@ class CpnScorer:
         self._format = torch.channels_last_3d if self.device.type == "cpu" else torch.contiguous_format
         self.model.to(memory_format=self._format)
         self.checkpoint = str(path)
+        cfg = cfg if cfg is not None else load_config(None)
+        self.symmetries = cfg.detect.symmetries
         self.hand_fit = None
         if self.model.cfg.hand_fit:
             from cpn_train.hand_fit import HandFit
 
-            self.hand_fit = HandFit(self.model.cfg.hand_fit, cfg if cfg is not None else load_config(None))
+            self.hand_fit = HandFit(self.model.cfg.hand_fit, cfg)
 
     def check_volume(self, volume) -> None:
         """InputError when the volume's voxel size or truncation differ from the training grid's."""
@@ -120,17 +124,17 @@ class CpnScorer:
     def score(self, tsdf: torch.Tensor, contacts: Contacts) -> torch.Tensor:
         if len(contacts) == 0:
             return torch.zeros(0, device=tsdf.device)
+        from cpn_train.symmetry import symmetric_scores
+
         with torch.inference_mode():
-            x = tsdf.to(self.device, torch.float32)[None, None]  # (1, 1, nx, ny, nz)
-            x = x.contiguous(memory_format=self._format)
-            pairs = contacts.pairs().to(self.device, torch.float32)[None]  # (1, P, 2, 3)
+            x = tsdf.to(self.device, torch.float32)  # (nx, ny, nz)
+            pairs = contacts.pairs().to(self.device, torch.float32)  # (P, 2, 3)
             fit = None
             if self.hand_fit is not None:
                 if contacts.grid is None:
                     raise ValueError("a model with the hand-fit input needs the contacts' grid")
-                fit = self.hand_fit(tsdf.to(self.device, torch.float32), contacts.grid, pairs[0])[None]  # (1, P, 3)
-            logits = self.model(x, pairs, fit)[0]  # (P,)
-            return torch.sigmoid(logits.float()).to(tsdf.device)
+                fit = self.hand_fit(x, contacts.grid, pairs)  # (P, 3)
+            return symmetric_scores(self.model, x, pairs, fit, self.symmetries, self._format).to(tsdf.device)
 
 
 def make_scorer(name: str, checkpoint=None, device="cpu", seed: int = 0, cfg=None) -> Scorer:

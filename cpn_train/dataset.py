@@ -19,6 +19,7 @@ from torch.utils.data import Dataset
 from cpn_data.errors import InputError
 from cpn_data.grid import Grid
 from cpn_data.store import read_scene_volume, scene_volume_keys
+from cpn_train.symmetry import augment
 
 
 def scene_files(data: Path | list[Path]) -> list[Path]:
@@ -96,29 +97,6 @@ def draw_pairs(pos: np.ndarray, neg: np.ndarray, count: int, natural_fraction: f
         return pairs, labels
     bal_pairs, bal_labels = balanced_pairs(pos, neg, count - n_nat, rng)
     return np.concatenate([bal_pairs, pairs]), np.concatenate([bal_labels, labels])
-
-
-def augment(volume: np.ndarray, pairs: np.ndarray, turns: int, flip_x: bool, flip_y: bool):
-    """Turn a volume and its pairs by ``turns`` x 90 degrees about z, then flip x and/or y.
-
-    volume: (nx, ny, nz); pairs: (..., 3) continuous voxel coordinates. A turn
-    needs nx == ny. The turn maps voxel (i, j) to (n - 1 - j, i) (np.rot90 on
-    axes (0, 1)); a flip of x maps i to nx - 1 - i. Returns new arrays.
-    """
-    nx, ny = volume.shape[:2]
-    if turns % 4 and nx != ny:
-        raise ValueError(f"a 90-degree turn needs a square xy grid, got {nx} x {ny}")
-    u = np.array(pairs, dtype=np.float32)
-    for _ in range(turns % 4):
-        volume = np.rot90(volume, 1, axes=(0, 1))
-        u = np.stack([nx - 1 - u[..., 1], u[..., 0], u[..., 2]], axis=-1)
-    if flip_x:
-        volume = volume[::-1]
-        u[..., 0] = nx - 1 - u[..., 0]
-    if flip_y:
-        volume = volume[:, ::-1]
-        u[..., 1] = ny - 1 - u[..., 1]
-    return np.ascontiguousarray(volume), u
 
 
 class SceneVolumes(Dataset):

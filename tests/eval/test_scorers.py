@@ -91,3 +91,32 @@ def test_cpn_scorer_gives_a_hand_fit_model_its_numbers_on_the_contacts_grid(tmp_
         blind = torch.sigmoid(model(tsdf[None, None], u[None], torch.zeros(1, 30, 3)))[0]
     np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-5)
     assert (got - blind).abs().max() > 1e-3
+
+
+def test_cpn_scorer_averages_over_the_configured_symmetries(tmp_path):
+    import dataclasses
+
+    from cpn_data.config import load_config
+    from cpn_train.checkpoint import save_checkpoint
+    from cpn_train.model import CPN
+    from cpn_train.symmetry import augment
+
+    torch.manual_seed(0)
+    model = CPN(ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16,), groups=2)).eval()
+    save_checkpoint(tmp_path / "c.pt", model, TsdfConfig(), epoch=1, metrics={})
+    tsdf = torch.rand(16, 16, 10) * 2 - 1
+    u = torch.rand(30, 2, 3) * torch.tensor([15.0, 15, 9])
+    cfg = load_config(None)
+    cfg8 = dataclasses.replace(cfg, detect=dataclasses.replace(cfg.detect, symmetries=8))
+    plain, averaged = CpnScorer(tmp_path / "c.pt", cfg=cfg), CpnScorer(tmp_path / "c.pt", cfg=cfg8)
+
+    def scores(scorer, volume, pairs):
+        c = _contacts(n1=torch.zeros(30, 3), n2=torch.zeros(30, 3))
+        c.u1, c.u2 = pairs[:, 0], pairs[:, 1]
+        return scorer.score(volume, c)
+
+    turned, moved = augment(tsdf, u, 1, True, False)  # the scene turned and mirrored, its pairs with it
+    np.testing.assert_allclose(scores(averaged, turned, moved).numpy(), scores(averaged, tsdf, u).numpy(), atol=1e-5)
+    assert (scores(plain, turned, moved) - scores(plain, tsdf, u)).abs().max() > 1e-3
+    with pytest.raises(ConfigError, match="detect.symmetries must be 1, 2, 4 or 8"):
+        dataclasses.replace(cfg.detect, symmetries=3)

@@ -1,5 +1,4 @@
-"""cpn_train/dataset.py: scene discovery, split, balanced pairs, augmentation, samples, bad files."""
-import itertools
+"""cpn_train/dataset.py: scene discovery, split, balanced pairs, samples, bad files."""
 
 import numpy as np
 import pytest
@@ -8,7 +7,7 @@ import torch
 from cpn_data.errors import InputError
 from cpn_data.grid import trilinear
 from cpn_data.store import read_scene, read_scene_volume, scene_volume_keys
-from cpn_train.dataset import SceneVolumes, augment, balanced_pairs, draw_pairs, scene_files, split_scenes
+from cpn_train.dataset import SceneVolumes, balanced_pairs, draw_pairs, scene_files, split_scenes
 
 from tests.train.train_fixtures import SHAPE, make_scene, write_scenes
 
@@ -86,29 +85,6 @@ def test_every_pair_when_pairs_per_volume_is_none(scenes):
     _, pos, neg, _ = read_scene_volume(files[0], n)
     s = ds[len(ds) - 1]
     assert s["pairs"].shape == (len(pos) + len(neg), 2, 3) and int(s["labels"].sum()) == len(pos)
-
-
-def test_augmentation_moves_volume_and_pairs_together():
-    rng = np.random.default_rng(3)
-    sc = make_scene(rng, shape=(16, 16, 10))
-    volume = sc.tsdf_clean + rng.normal(0, 0.1, sc.tsdf_clean.shape).astype(np.float32)  # no symmetry
-    u = rng.uniform(0, [15, 15, 9], size=(40, 2, 3)).astype(np.float32)
-    before = trilinear(volume, u.reshape(-1, 3))
-    results = set()
-    for turns, fx, fy in itertools.product(range(4), (False, True), (False, True)):
-        v2, u2 = augment(volume, u, turns, fx, fy)
-        assert v2.shape == volume.shape and v2.flags.c_contiguous and u2.shape == u.shape
-        np.testing.assert_allclose(trilinear(v2, u2.reshape(-1, 3)), before, atol=1e-5)
-        results.add(v2.tobytes())
-    assert len(results) == 8  # the 8 symmetries of the square, each once
-    # known answer: one turn sends voxel (i, j, k) to (n - 1 - j, i, k)
-    v2, u2 = augment(volume, np.array([[2.0, 7.0, 3.0]]), 1, False, False)
-    np.testing.assert_array_equal(u2, [[8.0, 2.0, 3.0]])
-    assert v2[8, 2, 3] == volume[2, 7, 3]
-    _, u2 = augment(volume, np.array([[2.0, 7.0, 3.0]]), 0, True, True)
-    np.testing.assert_array_equal(u2, [[13.0, 8.0, 3.0]])
-    with pytest.raises(ValueError, match="square"):
-        augment(np.zeros((4, 5, 3)), u, 1, False, False)
 
 
 def test_samples_are_deterministic_per_epoch_and_hold_the_scene(scenes):

@@ -17,7 +17,8 @@ only as counts for the labels of all its views (``label_stats``: collisions,
 then pairs labelled 0 on their object, then mismatched), so it covers the
 volumes that hold exactly those pairs (the volume of all the views); ``--split all`` scores every scene (scenes of held-out objects, say
 procedural-test), ``--symmetries K`` averages the CPN's scores over K of
-the grid's 8 turns and mirrors (:mod:`cpn_train.symmetry`), ``--split val`` the validation scenes of ``cpn train``'s split
+the grid's 8 turns and mirrors (:mod:`cpn_train.symmetry`; ``by_symmetry``
+then gives the AP under each one alone), ``--split val`` the validation scenes of ``cpn train``'s split
 (give the same ``--data`` folders as the training run), ``--markdown`` also
 prints the table to stderr. With ``--hand-fit A``, or a model that reads the
 hand-fit numbers (:mod:`cpn_train.hand_fit`), ``hand_fit`` gives the AP of the
@@ -66,10 +67,11 @@ def antipodal_scores(tsdf: np.ndarray, pairs: np.ndarray, cfg) -> np.ndarray:
 
 def cpn_scores(model, tsdf: np.ndarray, pairs: np.ndarray, fit: torch.Tensor | None = None,
                symmetries: int = 1) -> np.ndarray:
-    """(P,) CPN scores, averaged over ``symmetries`` of the grid's symmetries (:mod:`cpn_train.symmetry`);
-    fit: the pairs' (P, 3) hand-fit numbers, for a model with that input."""
+    """(symmetries, P) CPN scores under each of the first ``symmetries`` of the grid's symmetries
+    (:mod:`cpn_train.symmetry`; their mean is the symmetry-averaged score); fit: the pairs' (P, 3)
+    hand-fit numbers, for a model with that input."""
     return symmetric_scores(model, torch.from_numpy(tsdf), torch.from_numpy(pairs.astype(np.float32)),
-                            fit if model.cfg.hand_fit else None, symmetries, chunk=CHUNK).numpy()
+                            fit if model.cfg.hand_fit else None, symmetries, chunk=CHUNK, each=True).numpy()
 
 
 def summary(scores: np.ndarray, labels: np.ndarray, threshold: float) -> dict:
@@ -178,7 +180,8 @@ def main() -> None:
             anti.append(antipodal_scores(tsdf, pairs, cfg))
             views.append(np.full(len(pairs), int(n)))
             objects.append(np.full(len(pairs), num_objects))
-    cpn, anti, labels = np.concatenate(cpn), np.concatenate(anti), np.concatenate(labels)
+    each = np.concatenate(cpn, axis=1)  # (symmetries, pairs)
+    cpn, anti, labels = each.mean(0), np.concatenate(anti), np.concatenate(labels)
     views, objects, kinds = np.concatenate(views), np.concatenate(objects), np.concatenate(kinds)
     free = np.concatenate(free) if hand_fit is not None else None  # (pairs,) share of free approaches
     anti_threshold = 1 - math.atan(cfg.labels.friction) / (math.pi / 2)
@@ -193,6 +196,8 @@ def main() -> None:
               "by_objects": {int(k): group(objects == k) for k in np.unique(objects)},
               "by_negative_kind": kind_report(cpn[kinds >= 0], anti[kinds >= 0], kinds[kinds >= 0],
                                               None if free is None else free[kinds >= 0] > 0)}
+    if symmetries > 1:  # natural-balance AP of the scores under each symmetry alone, in SYMMETRIES' order
+        result["by_symmetry"] = [round(average_precision(e, labels), 4) for e in each]
     if free is not None:  # the hand-fit numbers alone, and as a filter on the CPN's scores
         result["hand_fit"] = {"approaches": approaches, "model_reads_them": bool(model.cfg.hand_fit),
                               "free_share_ap": round(average_precision(free, labels), 4),

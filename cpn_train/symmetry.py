@@ -56,8 +56,10 @@ def augment(volume, pairs, turns: int, flip_x: bool, flip_y: bool):
 
 @torch.no_grad()
 def symmetric_scores(model, tsdf: torch.Tensor, pairs: torch.Tensor, hand_fit: torch.Tensor | None = None,
-                     count: int = 1, memory_format=torch.contiguous_format, chunk: int | None = None) -> torch.Tensor:
-    """(P,) mean of sigmoid(model(...)) over the first ``count`` of :data:`SYMMETRIES`.
+                     count: int = 1, memory_format=torch.contiguous_format, chunk: int | None = None,
+                     each: bool = False) -> torch.Tensor:
+    """(P,) mean of sigmoid(model(...)) over the first ``count`` of :data:`SYMMETRIES`; with ``each``, the
+    (count, P) scores under each symmetry instead.
 
     model: a :class:`cpn_train.model.CPN`; tsdf: (nx, ny, nz) float32 on the
     model's device; pairs: (P, 2, 3) continuous voxel coordinates; hand_fit:
@@ -69,11 +71,11 @@ def symmetric_scores(model, tsdf: torch.Tensor, pairs: torch.Tensor, hand_fit: t
     if count not in COUNTS:
         raise ValueError(f"count must be one of {COUNTS}, got {count!r}")
     step = chunk or max(1, len(pairs))
-    total = torch.zeros(len(pairs), device=tsdf.device)
-    for turns, flip_x in SYMMETRIES[:count]:
+    scores = torch.zeros(count, len(pairs), device=tsdf.device)
+    for s, (turns, flip_x) in enumerate(SYMMETRIES[:count]):
         x, u = augment(tsdf, pairs, turns, flip_x, False)
         feats = model.encode(x[None, None].contiguous(memory_format=memory_format))
         for i in range(0, len(pairs), step):
             fit = None if hand_fit is None else hand_fit[None, i:i + step]
-            total[i:i + step] += torch.sigmoid(model.classify(feats, u[None, i:i + step], fit)[0].float())
-    return total / count
+            scores[s, i:i + step] = torch.sigmoid(model.classify(feats, u[None, i:i + step], fit)[0].float())
+    return scores if each else scores.mean(0)

@@ -53,11 +53,19 @@ def _model_volume_pairs():
     return model, tsdf, pairs
 
 
-def test_one_symmetry_is_the_plain_score():
+def test_one_symmetry_is_the_plain_score_and_each_symmetry_its_own():
     model, tsdf, pairs = _model_volume_pairs()
     with torch.no_grad():
         plain = torch.sigmoid(model(tsdf[None, None], pairs[None]))[0]
     torch.testing.assert_close(symmetric_scores(model, tsdf, pairs, count=1), plain)
+    # each symmetry's own scores: the second is the plain score of the scene turned once, pairs with it
+    each = symmetric_scores(model, tsdf, pairs, count=4, each=True, chunk=7)
+    t1, p1 = augment(tsdf, pairs, 1, False, False)
+    with torch.no_grad():
+        torch.testing.assert_close(each[1], torch.sigmoid(model(t1[None, None], p1[None]))[0])
+    assert each.shape == (4, 30)
+    torch.testing.assert_close(each[0], plain)
+    torch.testing.assert_close(each.mean(0), symmetric_scores(model, tsdf, pairs, count=4))
     with pytest.raises(ValueError, match="count"):
         symmetric_scores(model, tsdf, pairs, count=3)
 

@@ -9,6 +9,8 @@ minus B's with 95 % intervals (fractions, not %).
 
     python bench/bench_pooled.py --out out_seed0 --out out_seed1 --out out_seed2 \\
         --cell hand_packed_5_cpn_clean --against hand_packed_5_antipodal_clean
+    python bench/bench_pooled.py --out s4_seed0 --out s4_seed1 --against-out out_seed0 --against-out out_seed1 \\
+        --cell hand_packed_5_cpn_clean --against hand_packed_5_cpn_clean   # the same cell, other settings
 """
 from __future__ import annotations
 
@@ -36,20 +38,27 @@ def main() -> None:
     ap.add_argument("--out", type=Path, action="append", required=True, help="a bench_eval --out folder (repeat)")
     ap.add_argument("--cell", action="append", required=True, help="cell name, e.g. hand_packed_5_cpn_clean")
     ap.add_argument("--against", action="append", required=True, help="the baseline cell of each --cell")
+    ap.add_argument("--against-out", type=Path, action="append", default=None,
+                    help="read the baselines from these folders instead, the k-th paired with the k-th --out "
+                         "(the same seeds run with other settings, say another --config or --checkpoint)")
     args = ap.parse_args()
+    base_outs = args.against_out or args.out
+    if len(base_outs) != len(args.out):
+        ap.error(f"give one --against-out per --out ({len(args.out)} and {len(base_outs)})")
     if len(args.cell) != len(args.against):
         ap.error(f"give one --against per --cell ({len(args.cell)} cells, {len(args.against)} baselines)")
-    for out in args.out:
+    for out in args.out + (args.against_out or []):
         if not out.is_dir():
             ap.error(f"--out {out}: no such folder")
     result = []
     for cell, base in zip(args.cell, args.against):
-        a, b = pooled(args.out, cell), pooled(args.out, base)
+        a, b = pooled(args.out, cell), pooled(base_outs, base)
         if not a or not b:
             ap.error(f"no finished rounds of {cell if not a else base} in the --out folders")
         result.append({"cell": cell, "against": base, "summary": summarize(a), "against_summary": summarize(b),
                        **paired_difference(a, b)})
-    print(json.dumps({"outs": [str(o) for o in args.out], "pairs": result}, indent=1))
+    print(json.dumps({"outs": [str(o) for o in args.out], "against_outs": [str(o) for o in base_outs],
+                      "pairs": result}, indent=1))
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 """Clutter-removal figures from hand-made round records."""
 import numpy as np
+import pytest
 
 from cpn_eval.eval_metrics import by_count, paired_difference, summarize, table
 
@@ -118,3 +119,39 @@ def test_pooled_seeds_pair_rounds_within_each_seed_only(tmp_path):
     d = paired_difference(a, b)
     assert d["rounds"] == 6 and abs(d["gsr_diff"] - (18 / 24 - 18 / 24)) < 1e-9  # 12/12 and 6/12 against 18/24
     assert paired_difference(bench.pooled(outs[:1], "cpn"), bench.pooled(outs[:1], "base"))["gsr_diff"] == 0.25
+
+
+def test_pooled_baselines_from_other_folders(tmp_path, monkeypatch, capsys):
+    """bench/bench_pooled.py --against-out: the same cell run with other settings, seed k against seed k."""
+    import importlib.util
+    import json
+    import sys
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_pooled", Path(__file__).resolve().parents[2] / "bench" / "bench_pooled.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    folders = {}
+    for setting, per_seed in (("new", [(4, 0), (3, 1)]), ("old", [(2, 2), (3, 1)])):
+        for seed, (wins, losses) in enumerate(per_seed):
+            out = tmp_path / f"{setting}{seed}"
+            (out / "cpn" / "rounds").mkdir(parents=True)
+            for i in range(3):
+                r = _round(i, wins, losses)
+                (out / "cpn" / "rounds" / f"round_{i:06d}.json").write_text(json.dumps(r))
+            folders[setting, seed] = out
+    argv = ["bench_pooled.py", "--out", str(folders["new", 0]), "--out", str(folders["new", 1]),
+            "--against-out", str(folders["old", 0]), "--against-out", str(folders["old", 1]),
+            "--cell", "cpn", "--against", "cpn"]
+    monkeypatch.setattr(sys, "argv", argv)
+    bench.main()
+    pair = json.loads(capsys.readouterr().out)["pairs"][0]
+    # new: 12/12 and 9/12; old: 6/12 and 9/12 -> GSR 21/24 against 15/24
+    assert pair["rounds"] == 6 and abs(pair["gsr_diff"] - 6 / 24) < 1e-9
+    monkeypatch.setattr(sys, "argv", argv[:5] + ["--cell", "cpn", "--against", "cpn"])
+    bench.main()  # without --against-out the cell meets itself
+    assert json.loads(capsys.readouterr().out)["pairs"][0]["gsr_diff"] == 0
+    monkeypatch.setattr(sys, "argv", argv[:7] + ["--cell", "cpn", "--against", "cpn"])
+    with pytest.raises(SystemExit):
+        bench.main()  # two --out folders, one --against-out

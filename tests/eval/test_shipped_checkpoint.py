@@ -35,7 +35,8 @@ def test_hand_fit_checkpoint_reads_the_hand_fit_and_beats_the_default_on_validat
 
 
 # the default profile fine-tuned on scenes with the current labels (README: "Retrained on the current
-# labels"): not the default yet, since it scores the analytic cube's pair across y only 0.58
+# labels"): not the default yet, since it scores the analytic cube's pair across y only 0.58 (0.69
+# averaged over the grid's 8 symmetries, under which the network is not exactly invariant)
 CURRENT_LABELS_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_current_labels.pt")
 
 

@@ -190,7 +190,8 @@ def main() -> None:
         return report(cpn[mask], anti[mask], labels[mask], anti_threshold)
 
     result = {"checkpoint": str(args.checkpoint), "epoch": meta["epoch"], "data": [str(d) for d in args.data],
-              "split": args.split, "symmetries": symmetries, "scenes": len(scenes), "volumes": int(sum(len(scene_volume_keys(p)) for p in scenes)),
+              "split": args.split, "symmetries": symmetries, "scenes": len(scenes),
+              "volumes": int(sum(len(scene_volume_keys(p)) for p in scenes)),
               "all": group(np.ones(len(labels), bool)),
               "by_views": {int(n): group(views == n) for n in np.unique(views)},
               "by_objects": {int(k): group(objects == k) for k in np.unique(objects)},

@@ -111,7 +111,12 @@ class CpnScorer:
             self.hand_fit = HandFit(self.model.cfg.hand_fit, cfg)
 
     def check_volume(self, volume) -> None:
-        """InputError when the volume's voxel size or truncation differ from the training grid's."""
+        """InputError when the volume's voxel size or truncation differ from the training grid's, or when
+        ``detect.symmetries`` > 1 asks for turns of a grid that is not square in x and y."""
+        nx, ny = volume.grid.shape[:2]
+        if self.symmetries > 1 and nx != ny:
+            raise InputError(f"detect.symmetries = {self.symmetries} turns the grid about z, which needs as many "
+                             f"voxels in x as in y; the volume has {nx} x {ny} (set detect.symmetries = 1)")
         tsdf_cfg = self.meta.get("tsdf_config")
         if tsdf_cfg is None:
             return

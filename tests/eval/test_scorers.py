@@ -120,3 +120,11 @@ def test_cpn_scorer_averages_over_the_configured_symmetries(tmp_path):
     assert (scores(plain, turned, moved) - scores(plain, tsdf, u)).abs().max() > 1e-3
     with pytest.raises(ConfigError, match="detect.symmetries must be 1, 2, 4 or 8"):
         dataclasses.replace(cfg.detect, symmetries=3)
+    # a grid that is not square in x and y cannot be turned: a clear error before any scoring
+    from cpn_data.grid import Grid
+    from cpn_eval.volume import Volume
+
+    oblong = Volume(np.ones((16, 12, 10), np.float32), Grid((0.0, 0.0, 0.0), (16, 12, 10), 0.003), 0.005)
+    plain.check_volume(oblong)
+    with pytest.raises(InputError, match="detect.symmetries = 8 .* 16 x 12"):
+        averaged.check_volume(oblong)

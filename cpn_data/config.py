@@ -220,6 +220,8 @@ class TrainConfig:
     pos_weight: float = 1.0  # BCE weight of positives (class weighting)
     natural_fraction: float = 0.5  # share of each volume's pairs drawn from all its pairs at the data's class balance
     # (the rest half positive, half negative); 0 is the paper's balanced draw
+    consistency: float = 0.0  # > 0: each volume is also scored under one more of the grid's symmetries, and the
+    # mean squared difference of the two views' scores, times this, joins the loss (0: off; README, "Consistency")
     val_fraction: float = 0.1  # share of scenes held out for validation (split by scene, at least one)
     augment: bool = True  # random 90-degree turns about z (square xy grid) and x/y flips
     num_workers: int = 0  # DataLoader worker processes
@@ -228,7 +230,7 @@ class TrainConfig:
 
     def __post_init__(self):
         _positive(self, "train", "epochs", "batch_size", "lr", "lr_decay", "pairs_per_volume", "pos_weight")
-        _nonnegative(self, "train", "weight_decay", "num_workers", "seed")
+        _nonnegative(self, "train", "weight_decay", "num_workers", "seed", "consistency")
         if not 0 <= self.val_fraction < 1:
             raise ConfigError(f"train.val_fraction must be in [0, 1), got {self.val_fraction!r}")
         if not 0 <= self.natural_fraction <= 1:

@@ -7,7 +7,9 @@ grasp. Training shows the network each volume in a random one of them
 (:func:`augment`). The network is not exactly invariant, so its score of a
 pair varies from one symmetry to another; :func:`symmetric_scores` averages
 the scores over the first ``count`` of :data:`SYMMETRIES` (detect setting
-``detect.symmetries``: README, "Symmetry-averaged scores").
+``detect.symmetries``: README, "Symmetry-averaged scores"), and training can
+tie the scores of each volume to those of one more symmetry of it
+(:func:`augment_batch`, ``train.consistency``).
 
 Voxel conventions: pairs are continuous voxel coordinates (..., 3) of the
 volume (index i along x, j along y, k along z); one turn sends voxel (i, j, k)
@@ -52,6 +54,21 @@ def augment(volume, pairs, turns: int, flip_x: bool, flip_y: bool):
         volume = volume.flip(1)
         u = torch.stack([u[..., 0], ny - 1 - u[..., 1], u[..., 2]], dim=-1)
     return volume.contiguous(), u.clone() if u is pairs else u
+
+
+def augment_batch(tsdf: torch.Tensor, pairs: torch.Tensor, which: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A batch with sample b under ``SYMMETRIES[which[b]]`` (:func:`augment`, no mirror of y).
+
+    tsdf: (B, C, nx, ny, nz) tensor; pairs: (B, P, 2, 3) continuous voxel
+    coordinates; which: (B,) ints in [0, 8). Returns new tensors of the same shapes.
+    """
+    volumes, moved = [], []
+    for b, s in enumerate(which.tolist()):
+        turns, flip_x = SYMMETRIES[s]
+        channels = [augment(tsdf[b, c], pairs[b], turns, flip_x, False) for c in range(tsdf.shape[1])]
+        volumes.append(torch.stack([v for v, _ in channels]))
+        moved.append(channels[0][1])
+    return torch.stack(volumes), torch.stack(moved)
 
 
 @torch.no_grad()

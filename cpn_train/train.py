@@ -40,6 +40,7 @@ from cpn_train.dataset import SceneVolumes, scene_files, split_scenes
 from cpn_train.hand_fit import HandFit
 from cpn_train.metrics import json_safe, natural_and_balanced, plot_curves
 from cpn_train.model import CPN
+from cpn_train.symmetry import SYMMETRIES, augment_batch
 
 
 def _device(name: str | None) -> torch.device:
@@ -116,6 +117,38 @@ def _hand_fit(batch: dict, device: torch.device) -> torch.Tensor | None:
     return batch["hand_fit"].to(device, non_blocking=True) if "hand_fit" in batch else None
 
 
+def step_loss(net, tsdf: torch.Tensor, pairs: torch.Tensor, labels: torch.Tensor, fit: torch.Tensor | None,
+              pos_weight: torch.Tensor, consistency: float = 0.0, which: torch.Tensor | None = None,
+              amp_dtype=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The loss of one training step and the (B, P) logits of the batch as given.
+
+    tsdf: (B, 1, nx, ny, nz); pairs: (B, P, 2, 3) voxel coordinates; labels:
+    (B, P); fit: (B, P, 3) hand-fit numbers or None. Plain: the BCE of the
+    logits. With ``consistency`` > 0 the batch is scored a second time with
+    sample b under ``SYMMETRIES[which[b]]`` (one forward pass over both views):
+    the loss is the mean BCE of the two views plus ``consistency`` times the
+    mean squared difference of their scores (sigmoids) for the same pairs.
+    """
+    B = len(tsdf)
+    if consistency > 0:
+        tsdf2, pairs2 = augment_batch(tsdf, pairs, which)
+        tsdf, pairs = torch.cat([tsdf, tsdf2]), torch.cat([pairs, pairs2])
+        fit = None if fit is None else torch.cat([fit, fit])  # the hand-fit numbers keep under the symmetries
+        labels = torch.cat([labels, labels])
+    with torch.autocast(tsdf.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+        logits = net(tsdf, pairs, fit).float()  # (B or 2B, P)
+    loss = F.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight)
+    if consistency > 0:
+        scores = torch.sigmoid(logits)
+        loss = loss + consistency * (scores[:B] - scores[B:]).pow(2).mean()
+    return loss, logits[:B]
+
+
+def other_symmetries(count: int, generator: torch.Generator) -> torch.Tensor:
+    """(count,) indices into SYMMETRIES, uniform over the 7 that are not the identity."""
+    return torch.randint(1, len(SYMMETRIES), (count,), generator=generator)
+
+
 @torch.no_grad()
 def evaluate(model: CPN, loader: DataLoader, device: torch.device, amp_dtype, pos_weight: float) -> dict:
     """Validation metrics of ``model`` over ``loader`` (every labelled pair of each volume), gathered over
@@ -155,6 +188,7 @@ def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
                          f"with --init PT")
     stored = {"model": state["config"]["model"], "train": dict(state["train_state"].get("train_config", {}))}
     stored["train"].setdefault("natural_fraction", 0.0)  # runs from before the setting drew balanced pairs
+    stored["train"].setdefault("consistency", 0.0)  # ... and from before consistency had no such term
     stored["model"] = {"pair_geometry": False, "hand_fit": 0, **stored["model"]}  # ... and read no extra inputs
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
                          ignore=RESUMABLE)
@@ -214,6 +248,9 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
     files = scene_files(data)
     train_files, val_files = split_scenes(files, tc.val_fraction)
     tsdf_cfg = _data_grid(files[0], cfg.tsdf)
+    if tc.consistency > 0 and tsdf_cfg.shape[0] != tsdf_cfg.shape[1]:
+        raise ConfigError(f"train.consistency needs a grid square in x and y (its views are 90-degree turns), the "
+                          f"data's is {tsdf_cfg.shape[0]} x {tsdf_cfg.shape[1]}")
     train_set = SceneVolumes(train_files, tc.pairs_per_volume, tc.augment, tc.seed, tsdf_cfg.shape,
                              tc.natural_fraction)
     val_set = SceneVolumes(val_files or train_files, None, False, tc.seed, tsdf_cfg.shape)  # every pair
@@ -294,13 +331,14 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
             loss_sum, correct, seen = 0.0, 0, 0
             bar = tqdm(_loader(train_set, per_rank, tc.num_workers, sampler, dev.type == "cuda"),
                        desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not main, leave=False)
+            views = torch.Generator().manual_seed(tc.seed * 100_003 + epoch * 1_009 + rank)  # consistency's views
             for batch in bar:
                 tsdf = batch["tsdf"].to(dev, non_blocking=True)  # (B, 1, nx, ny, nz)
                 pairs = batch["pairs"].to(dev, non_blocking=True)  # (B, P, 2, 3)
                 labels = batch["labels"].to(dev, non_blocking=True)  # (B, P)
-                with torch.autocast(dev.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                    logits = net(tsdf, pairs, _hand_fit(batch, dev))  # (B, P)
-                loss = F.binary_cross_entropy_with_logits(logits.float(), labels, pos_weight=pos_weight)
+                which = other_symmetries(len(tsdf), views) if tc.consistency > 0 else None
+                loss, logits = step_loss(net, tsdf, pairs, labels, _hand_fit(batch, dev), pos_weight,
+                                         tc.consistency, which, amp_dtype)
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()
                 scaler.step(optimizer)

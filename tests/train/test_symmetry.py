@@ -7,7 +7,7 @@ import torch
 
 from cpn_data.grid import trilinear
 from cpn_train.model import CPN
-from cpn_train.symmetry import SYMMETRIES, augment, symmetric_scores
+from cpn_train.symmetry import SYMMETRIES, augment, augment_batch, symmetric_scores
 
 from tests.train.train_fixtures import SHAPE, TINY_MODEL, make_scene
 
@@ -84,3 +84,16 @@ def test_the_average_over_a_group_is_invariant_under_it():
             torch.testing.assert_close(moved[4], scores[4], rtol=0, atol=1e-5)
         else:
             assert (moved[4] - scores[4]).abs().max() > 1e-4
+
+
+def test_augment_batch_moves_each_sample_by_its_own_symmetry():
+    model, tsdf, pairs = _model_volume_pairs()
+    batch = torch.stack([tsdf, -tsdf, tsdf.flip(2)])[:, None]  # (3, 1, nx, ny, nz): three different volumes
+    many = torch.stack([pairs, pairs + 0.5, pairs.flip(1)])  # (3, P, 2, 3)
+    which = torch.tensor([0, 5, 3])
+    moved, moved_pairs = augment_batch(batch, many, which)
+    assert moved.shape == batch.shape and moved_pairs.shape == many.shape
+    for b, s in enumerate(which.tolist()):
+        v, u = augment(batch[b, 0], many[b], *SYMMETRIES[s], False)
+        assert torch.equal(moved[b, 0], v) and torch.equal(moved_pairs[b], u)
+    assert torch.equal(moved[0], batch[0]) and not torch.equal(moved[1], batch[1])

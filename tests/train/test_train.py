@@ -14,10 +14,12 @@ from typer.testing import CliRunner
 from cli import app
 from cpn_data.config import PROJECT_ROOT, TsdfConfig, load_config
 from cpn_data.errors import ConfigError, CpnError, InputError
+from cpn_data.grid import trilinear
 from cpn_train.checkpoint import load_checkpoint, load_model, save_checkpoint
 from cpn_train.dataset import SceneVolumes, scene_files
 from cpn_train.model import CPN
-from cpn_train.train import train
+from cpn_train.symmetry import augment_batch, symmetric_scores
+from cpn_train.train import other_symmetries, step_loss, train
 
 from tests.train.train_fixtures import SHAPE, TINY_MODEL, VOXEL, tiny_config, write_scenes
 
@@ -256,3 +258,69 @@ def test_training_on_held_out_objects_is_warned(tmp_path, capsys):
     train(tiny_config(epochs=1), data, tmp_path / "run", device="cpu")
     err = capsys.readouterr().err
     assert "warning: 1 scene(s) hold procedural-test objects" in err and "scene_002.h5" in err
+
+
+class _ReadsTheVolume(torch.nn.Module):
+    """A stand-in network whose logit is the TSDF at the first contact (plus a bias): invariant under every
+    symmetry, since a symmetry moves volume and pairs together."""
+
+    def __init__(self):
+        super().__init__()
+        self.bias = torch.nn.Parameter(torch.tensor(0.3))
+
+    def forward(self, tsdf, pairs, fit=None):
+        values = [torch.from_numpy(trilinear(t[0].numpy(), p[:, 0].numpy())) for t, p in zip(tsdf, pairs)]
+        return torch.stack(values) * 4 + self.bias
+
+
+class _ReadsX(_ReadsTheVolume):
+    """A stand-in whose logit is the first contact's x coordinate: not invariant."""
+
+    def forward(self, tsdf, pairs, fit=None):
+        return pairs[..., 0, 0] / 10 + self.bias
+
+
+def test_the_consistency_term_is_the_mean_squared_score_gap_of_two_views(scenes):
+    ds = SceneVolumes(scene_files(scenes)[:2], 32, augment=False, seed=0)
+    batch = [ds[i] for i in range(3)]
+    tsdf, pairs, labels = (torch.stack([b[k] for b in batch]) for k in ("tsdf", "pairs", "labels"))
+    w = torch.tensor(1.0)
+    which = other_symmetries(3, torch.Generator().manual_seed(0))
+    assert which.min() >= 1 and which.max() <= 7
+    for net in (_ReadsTheVolume(), _ReadsX()):
+        plain, logits = step_loss(net, tsdf, pairs, labels, None, w)
+        torch.testing.assert_close(plain, F.binary_cross_entropy_with_logits(net(tsdf, pairs), labels))
+        torch.testing.assert_close(logits, net(tsdf, pairs))
+        loss, logits2 = step_loss(net, tsdf, pairs, labels, None, w, consistency=2.0, which=which)
+        torch.testing.assert_close(logits2, logits)  # the logits of the batch as given
+        t2, p2 = augment_batch(tsdf, pairs, which)
+        other = net(t2, p2)
+        bce = (F.binary_cross_entropy_with_logits(logits, labels) + F.binary_cross_entropy_with_logits(other, labels)) / 2
+        gap = (torch.sigmoid(logits) - torch.sigmoid(other)).pow(2).mean()
+        torch.testing.assert_close(loss, bce + 2.0 * gap)
+        if isinstance(net, _ReadsX):
+            assert gap > 1e-3  # x moves under the turns and mirrors
+        else:
+            torch.testing.assert_close(loss, plain, atol=1e-5, rtol=0)  # an invariant network pays nothing
+
+
+def test_training_with_consistency_narrows_the_gap_between_symmetries(scenes, tmp_path):
+    """The same tiny run with and without the term: with it, the trained model's scores of the validation
+    pairs differ less from one symmetry to another."""
+    ds = SceneVolumes(scene_files(scenes), None, augment=False, seed=0)
+    spreads = {}
+    for weight in (0.0, 4.0):
+        train(tiny_config(epochs=3, consistency=weight), scenes, tmp_path / f"c{weight}")
+        model = load_model(tmp_path / f"c{weight}" / "checkpoints" / "last.pt")[0].eval()
+        gaps = []
+        for i in range(len(ds)):
+            s = symmetric_scores(model, ds[i]["tsdf"][0], ds[i]["pairs"], count=8, each=True)
+            gaps.append((s - s.mean(0)).abs().mean())
+        spreads[weight] = torch.stack(gaps).mean().item()
+    assert spreads[4.0] < 0.7 * spreads[0.0], spreads
+
+
+def test_consistency_needs_a_square_grid(tmp_path):
+    write_scenes(tmp_path / "d", 2, shape=(24, 20, 16))
+    with pytest.raises(ConfigError, match="train.consistency needs a grid square"):
+        train(tiny_config(epochs=1, consistency=1.0), tmp_path / "d", tmp_path / "run")

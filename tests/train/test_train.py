@@ -305,11 +305,12 @@ def test_the_consistency_term_is_the_mean_squared_score_gap_of_two_views(scenes)
 
 
 def test_training_with_consistency_narrows_the_gap_between_symmetries(scenes, tmp_path):
-    """The same tiny run with and without the term: with it, the trained model's scores of the validation
-    pairs differ less from one symmetry to another."""
+    """The same tiny run with two views per volume, with and without weight on their gap: with it, the
+    trained model's scores differ less from one symmetry to another. (The second view alone narrows the
+    gap too, so both runs have it: measured 0.0096 with weight 1e-9, 0.0046 with 50, 0.0145 one view.)"""
     ds = SceneVolumes(scene_files(scenes), None, augment=False, seed=0)
     spreads = {}
-    for weight in (0.0, 4.0):
+    for weight in (1e-9, 50.0):
         train(tiny_config(epochs=3, consistency=weight), scenes, tmp_path / f"c{weight}")
         model = load_model(tmp_path / f"c{weight}" / "checkpoints" / "last.pt")[0].eval()
         gaps = []
@@ -317,7 +318,7 @@ def test_training_with_consistency_narrows_the_gap_between_symmetries(scenes, tm
             s = symmetric_scores(model, ds[i]["tsdf"][0], ds[i]["pairs"], count=8, each=True)
             gaps.append((s - s.mean(0)).abs().mean())
         spreads[weight] = torch.stack(gaps).mean().item()
-    assert spreads[4.0] < 0.7 * spreads[0.0], spreads
+    assert spreads[50.0] < 0.7 * spreads[1e-9], spreads
 
 
 def test_consistency_needs_a_square_grid(tmp_path):

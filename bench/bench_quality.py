@@ -14,7 +14,7 @@ Prints one JSON object: all pairs, and per view count (tsdf/<n>) and per object
 count, and ``by_negative_kind``: which negatives the scorers mistake for
 positives. That needs the kind of each negative, which a scene file records
 only as counts for the labels of all its views (``label_stats``: collisions,
-then pairs labelled 0 on their object, then mismatched), so it covers the
+then pairs labelled 0 on their object, then mismatched, then hard mismatched), so it covers the
 volumes that hold exactly those pairs (the volume of all the views); ``--split all`` scores every scene (scenes of held-out objects, say
 procedural-test), ``--symmetries K`` averages the CPN's scores over K of
 the grid's 8 turns and mirrors (:mod:`cpn_train.symmetry`; ``by_symmetry``
@@ -88,16 +88,17 @@ def report(cpn: np.ndarray, anti: np.ndarray, labels: np.ndarray, anti_threshold
                          "antipodal": summary(anti[idx], labels[idx], anti_threshold)}}
 
 
-KINDS = ("collision", "label", "mismatched")  # the order of a volume's negatives (cpn_data.scene_labels)
+KINDS = ("collision", "label", "mismatched", "hard")  # the order of a volume's negatives (cpn_data.scene_labels)
 
 
 def negative_kinds(pos: np.ndarray, neg: np.ndarray, label_stats: dict) -> np.ndarray | None:
     """(P + Q,) 0 for positives and 1 + the index in KINDS for negatives; None when the volume's pairs
-    are not the all-views set the counts describe."""
+    are not the all-views set the counts describe. Scenes made before the hard mismatched negatives count none."""
     counts = [label_stats.get(f"neg_{k}", -1) for k in ("collision", "label", "mismatch")]
+    counts.append(label_stats.get("neg_hard", 0))
     if len(pos) != label_stats.get("positives", -1) or len(neg) != sum(counts) or min(counts) < 0:
         return None
-    return np.repeat(np.arange(4), [len(pos)] + counts).astype(np.int8)
+    return np.repeat(np.arange(len(KINDS) + 1), [len(pos)] + counts).astype(np.int8)
 
 
 def kind_report(cpn: np.ndarray, anti: np.ndarray, kinds: np.ndarray, free: np.ndarray | None = None) -> dict:
@@ -110,6 +111,9 @@ def kind_report(cpn: np.ndarray, anti: np.ndarray, kinds: np.ndarray, free: np.n
     if free is not None:
         out["positives_with_free_approach"] = round(float(free[pos].mean()), 4) if pos.any() else None
     for i, name in enumerate(KINDS, start=1):
+        if not (kinds == i).any():  # say, hard mismatched negatives in scenes made before them
+            out[name] = {"negatives": 0}
+            continue
         alone, without = pos | (kinds == i), (kinds != i)
         out[name] = {"negatives": int((kinds == i).sum()),
                      "share_of_negatives": round(float((kinds == i).sum() / max(1, (kinds > 0).sum())), 4),

@@ -114,6 +114,8 @@ class SceneConfig:
     surface_threshold: float = 0.5  # keep a pair if |clean TSDF| < this at both contacts (TSDF units)
     mismatch_angle: float = 17.0  # re-paired contacts must turn the grasp vector by more than this (deg)
     mismatch_ratio: float = 1.0  # mismatched negatives made per positive
+    hard_mismatch_ratio: float = 1.0  # hard mismatched negatives (p2 slid on its own surface) per positive
+    hard_mismatch_angle: float = 40.0  # ... whose grasp vector turns by mismatch_angle to this (deg)
     min_pairs: int = 10  # skip a scene (leave out a tsdf/<n>) with fewer positives or negatives (in its own pairs)
     save_depth: bool = False  # store depth/clean and depth/noisy
     hand_spacing: float = 0.005  # hand check: other objects' mesh edges split to this (m); boxes grow by it / sqrt(3)
@@ -150,8 +152,11 @@ class SceneConfig:
                   "tray_size", "tray_depth", "time_step", "density", "settle_time", "rest_speed",
                   "rest_angular_speed", "explode_speed", "max_attempts", "packed_tries", "stacked_region",
                   "convex_ratio", "vhacd_resolution", "vhacd_concavity", "coacd_threshold", "hand_spacing")
-        _nonnegative(self, "scene", "mismatch_angle", "mismatch_ratio", "min_pairs", "min_mass", "drop_gap",
-                     "drop_interval")
+        _nonnegative(self, "scene", "mismatch_angle", "mismatch_ratio", "hard_mismatch_ratio", "min_pairs",
+                     "min_mass", "drop_gap", "drop_interval")
+        if self.hard_mismatch_ratio > 0 and not self.mismatch_angle < self.hard_mismatch_angle <= 90:
+            raise ConfigError(f"scene.hard_mismatch_angle must lie in (scene.mismatch_angle, 90] degrees, "
+                              f"got {self.hard_mismatch_angle!r}")
         if not self.num_objects or min(self.num_objects) < 1:
             raise ConfigError(f"scene.num_objects must be a non-empty list of positive counts, "
                               f"got {list(self.num_objects)}")
@@ -220,8 +225,10 @@ class TrainConfig:
     pos_weight: float = 1.0  # BCE weight of positives (class weighting)
     natural_fraction: float = 0.5  # share of each volume's pairs drawn from all its pairs at the data's class balance
     # (the rest half positive, half negative); 0 is the paper's balanced draw
-    consistency: float = 0.0  # > 0: each volume is also scored under one more of the grid's symmetries, and the
-    # mean squared difference of the two views' scores, times this, joins the loss (0: off; README, "Consistency")
+    symmetry_views: int = 1  # 2: each volume is also scored under one more of the grid's symmetries, both views
+    # in the loss (README, "Consistency across the symmetries")
+    consistency: float = 0.0  # > 0 (needs symmetry_views = 2): the mean squared difference of the two views'
+    # scores, times this, joins the loss (0: off)
     val_fraction: float = 0.1  # share of scenes held out for validation (split by scene, at least one)
     augment: bool = True  # random 90-degree turns about z (square xy grid) and x/y flips
     num_workers: int = 0  # DataLoader worker processes
@@ -231,6 +238,11 @@ class TrainConfig:
     def __post_init__(self):
         _positive(self, "train", "epochs", "batch_size", "lr", "lr_decay", "pairs_per_volume", "pos_weight")
         _nonnegative(self, "train", "weight_decay", "num_workers", "seed", "consistency")
+        if self.symmetry_views not in (1, 2):
+            raise ConfigError(f"train.symmetry_views must be 1 or 2, got {self.symmetry_views!r}")
+        if self.consistency > 0 and self.symmetry_views != 2:
+            raise ConfigError(f"train.consistency ({self.consistency}) ties the scores of two views of a volume: "
+                              f"it needs train.symmetry_views = 2")
         if not 0 <= self.val_fraction < 1:
             raise ConfigError(f"train.val_fraction must be in [0, 1), got {self.val_fraction!r}")
         if not 0 <= self.natural_fraction <= 1:

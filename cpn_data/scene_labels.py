@@ -11,10 +11,14 @@
 4. Negative: labelled 0 on the object, every approach colliding in the scene,
    or mismatched: a positive's p1 re-paired with another visible contact within
    the gripper's reach so that the grasp vector turns by more than
-   ``scene.mismatch_angle`` and the new pair fails the antipodal test.
+   ``scene.mismatch_angle`` and the new pair fails the antipodal test; and hard
+   mismatched: p2 slid along the surface of the positive's p2 (facing the same
+   way) so that the grasp vector turns by between ``scene.mismatch_angle`` and
+   ``scene.hard_mismatch_angle``, the friction cone on one pair of faces.
    A volume stores its negatives as the colliding pairs, then those labelled 0,
-   then the mismatched ones; the scene's ``label_stats`` count the three for the
-   labels of all its views.
+   then the mismatched ones, then the hard mismatched ones; the scene's
+   ``label_stats`` count the four (``neg_collision``, ``neg_label``,
+   ``neg_mismatch``, ``neg_hard``) for the labels of all its views.
 
 Grasp depth (``scene.depth_rule``): the hand takes the detector's grasp depth
 (:mod:`cpn_eval.poses`): where its lowest box corner at the closing line would
@@ -210,6 +214,39 @@ def wall_points(tray, spacing: float) -> np.ndarray:
 # ------------------------------------------------------------------ mismatched pairs
 
 
+def _repair(rng: np.random.Generator, p1, n1, pool, pool_normals, count: int, max_width: float, min_width: float,
+            friction: float, accept) -> tuple[np.ndarray, np.ndarray]:
+    """Re-pair ``count`` first contacts drawn from p1 (P, 3), outward normals n1, with pool points.
+
+    For a drawn row i, p2 is a random pool point within [min_width, max_width] of p1[i] that fails the
+    antipodal test with ``friction`` and that ``accept(i, u (C, 3), cand (C,))`` allows (u: the unit
+    vectors from p1[i] to the candidates ``cand``, indices into pool). Returns (p1 (R, 3), p2 (R, 3)),
+    R <= count.
+    """
+    if count <= 0 or len(p1) == 0 or len(pool) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    cos_cone = np.cos(np.arctan(friction))
+    tree = cKDTree(pool)
+    picks = rng.choice(len(p1), size=count, replace=count > len(p1))
+    near = tree.query_ball_point(p1[picks], r=max_width)
+    rows, out2 = [], []
+    for i, cand in zip(picks, near):
+        if not cand:
+            continue
+        cand = np.asarray(cand)
+        d = pool[cand] - p1[i]
+        w = np.linalg.norm(d, axis=1)
+        u = d / np.maximum(w, 1e-12)[:, None]
+        antipodal = (u @ -n1[i] >= cos_cone) & (np.sum(u * pool_normals[cand], axis=1) >= cos_cone)
+        ok = (w >= min_width) & ~antipodal & accept(i, u, cand)
+        if ok.any():
+            rows.append(i)
+            out2.append(pool[cand[rng.choice(np.flatnonzero(ok))]])
+    if not rows:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    return p1[np.asarray(rows)], np.asarray(out2)
+
+
 def mismatched_pairs(rng: np.random.Generator, p1, g, n1, pool, pool_normals, count: int, max_width: float,
                      min_width: float, min_angle_deg: float, friction: float) -> tuple[np.ndarray, np.ndarray]:
     """Re-pair contacts into negatives.
@@ -221,30 +258,31 @@ def mismatched_pairs(rng: np.random.Generator, p1, g, n1, pool, pool_normals, co
     ``min_angle_deg`` from g and that fails the antipodal test with ``friction``.
     Returns (p1 (R, 3), p2 (R, 3)), R <= count.
     """
-    if count <= 0 or len(p1) == 0 or len(pool) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
     cos_turn = np.cos(np.deg2rad(min_angle_deg))
-    cos_cone = np.cos(np.arctan(friction))
-    tree = cKDTree(pool)
-    picks = rng.choice(len(p1), size=count, replace=count > len(p1))
-    near = tree.query_ball_point(p1[picks], r=max_width)
-    out1, out2 = [], []
-    for i, cand in zip(picks, near):
-        if not cand:
-            continue
-        cand = np.asarray(cand)
-        d = pool[cand] - p1[i]
-        w = np.linalg.norm(d, axis=1)
-        u = d / np.maximum(w, 1e-12)[:, None]
-        antipodal = (u @ -n1[i] >= cos_cone) & (np.sum(u * pool_normals[cand], axis=1) >= cos_cone)
-        ok = (w >= min_width) & (u @ g[i] < cos_turn) & ~antipodal
-        if ok.any():
-            j = cand[rng.choice(np.flatnonzero(ok))]
-            out1.append(p1[i])
-            out2.append(pool[j])
-    if not out1:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    return np.asarray(out1), np.asarray(out2)
+    return _repair(rng, p1, n1, pool, pool_normals, count, max_width, min_width, friction,
+                   lambda i, u, cand: u @ g[i] < cos_turn)
+
+
+def hard_mismatched_pairs(rng: np.random.Generator, p1, g, n1, n2, pool, pool_normals, count: int,
+                          max_width: float, min_width: float, min_angle_deg: float, max_angle_deg: float,
+                          friction: float) -> tuple[np.ndarray, np.ndarray]:
+    """Hard mismatched negatives: p2 slid along the surface of the positive's p2, out of the friction cone.
+
+    As :func:`mismatched_pairs`, with n2 (P, 3) the positives' second outward
+    normals, but p2 must face as the positive's p2 does (its normal within
+    ``min_angle_deg`` of n2) and the grasp vector turns by between
+    ``min_angle_deg`` and ``max_angle_deg`` from g: the same two faces, the
+    contact line tilted just past the cone. These are the negatives that teach
+    the cone on one surface; a broad re-pairing mostly lands on other faces.
+    Returns (p1 (R, 3), p2 (R, 3)), R <= count.
+    """
+    cos_min, cos_max = np.cos(np.deg2rad(min_angle_deg)), np.cos(np.deg2rad(max_angle_deg))
+
+    def accept(i, u, cand):
+        turn = u @ g[i]
+        return (turn < cos_min) & (turn >= cos_max) & (pool_normals[cand] @ n2[i] >= cos_min)
+
+    return _repair(rng, p1, n1, pool, pool_normals, count, max_width, min_width, friction, accept)
 
 
 # ------------------------------------------------------------------ the whole scene
@@ -287,8 +325,8 @@ def _pairs_in_view(objects, cat, owner, visible, graspable, free, grid, scene_cf
     """Positives and negatives among the pairs ``visible`` (M,) bool in one clean TSDF.
 
     graspable: (M,) bool, labelled 1 with a free angle on the object; free: (M, K) bool scene-free approaches
-    (:func:`scene_free`, for every graspable pair visible in some volume); mismatched: (m1, m2) mismatched
-    negatives to use, else drawn from these positives and visible contacts. The result's ``mismatched``
+    (:func:`scene_free`, for every graspable pair visible in some volume); mismatched: (m1, m2, hard) mismatched
+    negatives to use (hard: (R,) bool, which are hard ones), else drawn from these positives and visible contacts. The result's ``mismatched``
     holds them.
     """
     p1, p2 = cat["p1"], cat["p2"]
@@ -297,23 +335,30 @@ def _pairs_in_view(objects, cat, owner, visible, graspable, free, grid, scene_cf
     pos_idx, collide_idx = np.flatnonzero(ok), np.flatnonzero(cand & ~ok)
     label_neg_idx = np.flatnonzero(visible & ~graspable)
 
-    if mismatched is None:  # mismatched negatives from the positives
+    if mismatched is None:  # mismatched negatives from the positives, the broad ones then the hard ones
         vis = np.flatnonzero(visible)
         pool = np.concatenate([p1[vis], p2[vis]])
         pool_n = np.concatenate([cat["n1"][vis], cat["n2"][vis]])
         max_width = min(min(o.labels.max_width for o in objects), gripper.MAX_WIDTH)
-        count = int(round(scene_cfg.mismatch_ratio * len(pos_idx)))
-        mismatched = mismatched_pairs(rng, p1[pos_idx], normalize(p2[pos_idx] - p1[pos_idx]), cat["n1"][pos_idx],
-                                      pool, pool_n, count, max_width, grid.voxel_size, scene_cfg.mismatch_angle,
-                                      min(o.labels.friction for o in objects))
-    m1, m2 = mismatched
+        friction = min(o.labels.friction for o in objects)
+        q1, g, n1 = p1[pos_idx], normalize(p2[pos_idx] - p1[pos_idx]), cat["n1"][pos_idx]
+        broad = mismatched_pairs(rng, q1, g, n1, pool, pool_n, int(round(scene_cfg.mismatch_ratio * len(pos_idx))),
+                                 max_width, grid.voxel_size, scene_cfg.mismatch_angle, friction)
+        hard = hard_mismatched_pairs(rng, q1, g, n1, cat["n2"][pos_idx], pool, pool_n,
+                                     int(round(scene_cfg.hard_mismatch_ratio * len(pos_idx))), max_width,
+                                     grid.voxel_size, scene_cfg.mismatch_angle, scene_cfg.hard_mismatch_angle,
+                                     friction)
+        mismatched = (np.concatenate([broad[0], hard[0]]), np.concatenate([broad[1], hard[1]]),
+                      np.repeat([False, True], [len(broad[0]), len(hard[0])]))
+    m1, m2, is_hard = mismatched
     neg_idx = np.concatenate([collide_idx, label_neg_idx])
     pos = np.stack([p1[pos_idx], p2[pos_idx]], axis=1)
     neg = np.concatenate([np.stack([p1[neg_idx], p2[neg_idx]], axis=1), np.stack([m1, m2], axis=1).reshape(-1, 2, 3)])
     stats = dict(pairs=int(len(p1)), visible=int(visible.sum()), candidates=int(cand.sum()),
                  positives=int(len(pos_idx)), neg_collision=int(len(collide_idx)),
-                 neg_label=int(len(label_neg_idx)), neg_mismatch=int(len(m1)))
-    return dict(pos=pos, neg=neg, pos_free=free[pos_idx], pos_owner=owner[pos_idx], stats=stats, mismatched=(m1, m2))
+                 neg_label=int(len(label_neg_idx)), neg_mismatch=int((~is_hard).sum()), neg_hard=int(is_hard.sum()))
+    return dict(pos=pos, neg=neg, pos_free=free[pos_idx], pos_owner=owner[pos_idx], stats=stats,
+                mismatched=(m1, m2, is_hard))
 
 
 def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, tray, scene_cfg, width_margin: float,
@@ -354,12 +399,12 @@ def label_scene(objects: list[SceneObject], tsdf_clean: np.ndarray, grid: Grid, 
     free[check] = scene_free(objects, cat, owner, check, tray, scene_cfg, width_margin, K, pull_back)
     result = _pairs_in_view(objects, cat, owner, visible.pop(None), graspable, free, grid, scene_cfg, rng)
     result["stats"]["hand_margin"] = round(float(scene_cfg.hand_spacing / np.sqrt(3.0)), 5)
-    m1, m2 = result["mismatched"]
+    m1, m2, is_hard = result["mismatched"]
     views = {}
     for n, vis in visible.items():
         seen = (surface_mask(clean_views[n], grid, m1, scene_cfg.surface_threshold)
                 & surface_mask(clean_views[n], grid, m2, scene_cfg.surface_threshold))
         views[n] = _pairs_in_view(objects, cat, owner, vis, graspable, free, grid, scene_cfg, rng,
-                                  (m1[seen], m2[seen]))
+                                  (m1[seen], m2[seen], is_hard[seen]))
     result["views"] = {n: views.get(n, dict(result)) for n in sorted(clean_views)}
     return result

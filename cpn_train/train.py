@@ -118,23 +118,26 @@ def _hand_fit(batch: dict, device: torch.device) -> torch.Tensor | None:
 
 
 def step_loss(net, tsdf: torch.Tensor, pairs: torch.Tensor, labels: torch.Tensor, fit: torch.Tensor | None,
-              pos_weight: torch.Tensor, consistency: float = 0.0, which: torch.Tensor | None = None,
+              pos_weight: torch.Tensor, which: torch.Tensor | None = None, consistency: float = 0.0,
               amp_dtype=None) -> tuple[torch.Tensor, torch.Tensor]:
     """The loss of one training step and the (B, P) logits of the batch as given.
 
     tsdf: (B, 1, nx, ny, nz); pairs: (B, P, 2, 3) voxel coordinates; labels:
-    (B, P); fit: (B, P, 3) hand-fit numbers or None. Plain: the BCE of the
-    logits. With ``consistency`` > 0 the batch is scored a second time with
-    sample b under ``SYMMETRIES[which[b]]`` (one forward pass over both views):
-    the loss is the mean BCE of the two views plus ``consistency`` times the
-    mean squared difference of their scores (sigmoids) for the same pairs.
+    (B, P); fit: (B, P, 3) hand-fit numbers or None. Plain (``which`` None):
+    the BCE of the logits. With ``which`` (B,) the batch is scored a second
+    time with sample b under ``SYMMETRIES[which[b]]`` (one forward pass over
+    both views, ``train.symmetry_views`` = 2): the loss is the mean BCE of the
+    two views, plus ``consistency`` times the mean squared difference of their
+    scores (sigmoids) for the same pairs.
     """
     B = len(tsdf)
-    if consistency > 0:
+    if which is not None:
         tsdf2, pairs2 = augment_batch(tsdf, pairs, which)
         tsdf, pairs = torch.cat([tsdf, tsdf2]), torch.cat([pairs, pairs2])
         fit = None if fit is None else torch.cat([fit, fit])  # the hand-fit numbers keep under the symmetries
         labels = torch.cat([labels, labels])
+    elif consistency > 0:
+        raise ValueError("step_loss: consistency needs a second view (which)")
     with torch.autocast(tsdf.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
         logits = net(tsdf, pairs, fit).float()  # (B or 2B, P)
     loss = F.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight)
@@ -189,6 +192,7 @@ def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
     stored = {"model": state["config"]["model"], "train": dict(state["train_state"].get("train_config", {}))}
     stored["train"].setdefault("natural_fraction", 0.0)  # runs from before the setting drew balanced pairs
     stored["train"].setdefault("consistency", 0.0)  # ... and from before consistency had no such term
+    stored["train"].setdefault("symmetry_views", 2 if stored["train"]["consistency"] > 0 else 1)  # it came with one
     stored["model"] = {"pair_geometry": False, "hand_fit": 0, **stored["model"]}  # ... and read no extra inputs
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
                          ignore=RESUMABLE)
@@ -248,9 +252,9 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
     files = scene_files(data)
     train_files, val_files = split_scenes(files, tc.val_fraction)
     tsdf_cfg = _data_grid(files[0], cfg.tsdf)
-    if tc.consistency > 0 and tsdf_cfg.shape[0] != tsdf_cfg.shape[1]:
-        raise ConfigError(f"train.consistency needs a grid square in x and y (its views are 90-degree turns), the "
-                          f"data's is {tsdf_cfg.shape[0]} x {tsdf_cfg.shape[1]}")
+    if tc.symmetry_views > 1 and tsdf_cfg.shape[0] != tsdf_cfg.shape[1]:
+        raise ConfigError(f"train.symmetry_views = {tc.symmetry_views} needs a grid square in x and y (its views are "
+                          f"90-degree turns), the data's is {tsdf_cfg.shape[0]} x {tsdf_cfg.shape[1]}")
     train_set = SceneVolumes(train_files, tc.pairs_per_volume, tc.augment, tc.seed, tsdf_cfg.shape,
                              tc.natural_fraction)
     val_set = SceneVolumes(val_files or train_files, None, False, tc.seed, tsdf_cfg.shape)  # every pair
@@ -331,14 +335,14 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
             loss_sum, correct, seen = 0.0, 0, 0
             bar = tqdm(_loader(train_set, per_rank, tc.num_workers, sampler, dev.type == "cuda"),
                        desc=f"epoch {epoch + 1}/{tc.epochs}", disable=not main, leave=False)
-            views = torch.Generator().manual_seed(tc.seed * 100_003 + epoch * 1_009 + rank)  # consistency's views
+            views = torch.Generator().manual_seed(tc.seed * 100_003 + epoch * 1_009 + rank)  # the second views
             for batch in bar:
                 tsdf = batch["tsdf"].to(dev, non_blocking=True)  # (B, 1, nx, ny, nz)
                 pairs = batch["pairs"].to(dev, non_blocking=True)  # (B, P, 2, 3)
                 labels = batch["labels"].to(dev, non_blocking=True)  # (B, P)
-                which = other_symmetries(len(tsdf), views) if tc.consistency > 0 else None
-                loss, logits = step_loss(net, tsdf, pairs, labels, _hand_fit(batch, dev), pos_weight,
-                                         tc.consistency, which, amp_dtype)
+                which = other_symmetries(len(tsdf), views) if tc.symmetry_views == 2 else None
+                loss, logits = step_loss(net, tsdf, pairs, labels, _hand_fit(batch, dev), pos_weight, which,
+                                         tc.consistency, amp_dtype)
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()
                 scaler.step(optimizer)

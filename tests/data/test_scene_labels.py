@@ -9,8 +9,8 @@ from cpn_data.geometry import approach_basis, grasp_frames, invert_transform, ma
     random_rotation, transform_points
 from cpn_data.grid import Grid
 from cpn_data.hand_sweep import HandSweep
-from cpn_data.scene_labels import DEPTH_STEP, PullBack, SceneObject, label_scene, mismatched_pairs, scene_free, \
-    scene_pairs, surface_mask, table_collisions, world_pairs
+from cpn_data.scene_labels import DEPTH_STEP, PullBack, SceneObject, hard_mismatched_pairs, label_scene, \
+    mismatched_pairs, scene_free, scene_pairs, surface_mask, table_collisions, world_pairs
 from cpn_data.scenes import fuse, render_views, scene_tray
 from cpn_data.simulation import World
 from cpn_data.store import ObjectLabels
@@ -148,6 +148,34 @@ def test_mismatched_pairs_turn_the_grasp_vector_and_are_not_antipodal():
     assert (turn > 17.0).all()
 
 
+def test_hard_mismatched_pairs_slide_p2_on_its_face_just_past_the_cone():
+    """Two parallel faces 4 cm apart (x = 0 facing -x, x = 0.04 facing +x) and a top face: every hard
+    negative keeps p1, puts p2 on the far face and tilts the contact line by 17-40 deg, out of the cone."""
+    rng = np.random.default_rng(2)
+    yz = rng.uniform(-0.03, 0.03, size=(600, 2))
+    near = np.c_[np.zeros(300), yz[:300]]
+    far = np.c_[np.full(300, 0.04), yz[300:]]
+    top = np.c_[rng.uniform(0, 0.04, 200), rng.uniform(-0.03, 0.03, 200), np.full(200, 0.03)]
+    pool = np.concatenate([near, far, top])
+    normals = np.concatenate([np.tile([-1.0, 0, 0], (300, 1)), np.tile([1.0, 0, 0], (300, 1)),
+                              np.tile([0, 0, 1.0], (200, 1))])
+    p1 = near[:40] * [1, 0.3, 0.3]  # positives straight across, near the faces' middle
+    g = np.tile([1.0, 0, 0], (40, 1))
+    n1, n2 = np.tile([-1.0, 0, 0], (40, 1)), np.tile([1.0, 0, 0], (40, 1))
+    m1, m2 = hard_mismatched_pairs(rng, p1, g, n1, n2, pool, normals, 60, 0.08, 0.003, 17.0, 40.0, 0.3)
+    assert len(m1) == 60
+    assert np.allclose(m2[:, 0], 0.04)  # on the far face, not the top one
+    assert all((p1 == a).all(1).any() for a in m1)
+    turn = np.degrees(np.arccos(np.clip(normalize(m2 - m1) @ [1.0, 0, 0], -1, 1)))
+    assert (turn > 17.0).all() and (turn <= 40.0).all()
+    # the broad re-pairing from the same positives mostly leaves the far face
+    b1, b2 = mismatched_pairs(rng, p1, g, n1, pool, normals, 60, 0.08, 0.003, 17.0, 0.3)
+    assert np.mean(np.isclose(b2[:, 0], 0.04)) < 0.6
+    # a turn band that the far face cannot give within reach finds none
+    e1, _ = hard_mismatched_pairs(rng, p1, g, n1, n2, pool, normals, 60, 0.045, 0.003, 60.0, 80.0, 0.3)
+    assert len(e1) == 0
+
+
 @pytest.fixture(scope="module")
 def two_box_scene():
     """Box A (5 cm cube) in the tray centre; a low box B 2 cm beside its +x face; clean TSDF of 8 views."""
@@ -189,11 +217,12 @@ def test_label_scene_positive_negative_and_hidden(two_box_scene):
     for i in (2,):  # z pair: hidden bottom contact, in neither set
         assert not _rows(pos, wp["p1"][i], wp["p2"][i]) and not _rows(neg, wp["p1"][i], wp["p2"][i])
     assert out["stats"]["visible"] == 3
-    assert len(pos) == 1 and out["stats"]["neg_mismatch"] == 1 and len(neg) == 3
+    hard = out["stats"]["neg_hard"]
+    assert len(pos) == 1 and out["stats"]["neg_mismatch"] == 1 and len(neg) == 3 + hard
     # negatives in the order the counts give them (bench_quality's breakdown by kind relies on it)
     assert (out["stats"]["neg_collision"], out["stats"]["neg_label"]) == (1, 1)
     assert _rows(neg, wp["p1"][0], wp["p2"][0]) == [0] and _rows(neg, wp["p1"][3], wp["p2"][3]) == [1]
-    mis = neg[-1]  # the mismatched pair starts at the positive's p1 and turns by > 17 deg
+    mis = neg[2]  # the mismatched pair starts at the positive's p1 and turns by > 17 deg
     np.testing.assert_allclose(mis[0], pos[0, 0])
     assert np.degrees(np.arccos(normalize(mis[1] - mis[0]) @ normalize(pos[0, 1] - pos[0, 0]))) > 17.0
 
@@ -253,3 +282,25 @@ def test_each_volume_gets_the_pairs_its_own_views_saw():
     all_ends = np.concatenate([out["pos"], out["neg"]]).reshape(-1, 3)
     unseen = all_ends[~surface_mask(clean_views[2], grid, all_ends, cfg.scene.surface_threshold)]
     assert len(unseen) > 100 and np.mean(unseen[:, 0] > cx) > 0.6  # mostly on the far (+x) side (75 %)
+
+
+def test_quality_bench_splits_negatives_by_kind_hard_ones_last():
+    """bench/bench_quality.py reads a volume's negatives in the order label_scene writes them."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_quality", Path(__file__).resolve().parents[2] / "bench" / "bench_quality.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    pos, neg = np.zeros((2, 2, 3)), np.zeros((7, 2, 3))
+    stats = dict(positives=2, neg_collision=1, neg_label=2, neg_mismatch=3, neg_hard=1)
+    assert bench.negative_kinds(pos, neg, stats).tolist() == [0, 0, 1, 2, 2, 3, 3, 3, 4]
+    old = dict(stats, neg_mismatch=4)
+    del old["neg_hard"]  # a scene made before the hard ones: none of them
+    assert bench.negative_kinds(pos, neg, old).tolist() == [0, 0, 1, 2, 2, 3, 3, 3, 3]
+    assert bench.negative_kinds(pos, neg[:6], stats) is None  # not the all-views set
+    kinds = np.array([0, 0, 1, 2, 2, 3, 3, 3, 3])
+    cpn = np.array([0.9, 0.8, 0.1, 0.95, 0.2, 0.1, 0.1, 0.1, 0.1])
+    report = bench.kind_report(cpn, cpn, kinds)
+    assert report["hard"] == {"negatives": 0} and report["label"]["share_of_cpn_false_positives"] == 1.0

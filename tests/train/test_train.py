@@ -298,6 +298,7 @@ def test_the_consistency_term_is_the_mean_squared_score_gap_of_two_views(scenes)
         bce = (F.binary_cross_entropy_with_logits(logits, labels) + F.binary_cross_entropy_with_logits(other, labels)) / 2
         gap = (torch.sigmoid(logits) - torch.sigmoid(other)).pow(2).mean()
         torch.testing.assert_close(loss, bce + 2.0 * gap)
+        torch.testing.assert_close(step_loss(net, tsdf, pairs, labels, None, w, which=which)[0], bce)  # two views
         if isinstance(net, _ReadsX):
             assert gap > 1e-3  # x moves under the turns and mirrors
         else:
@@ -307,21 +308,25 @@ def test_the_consistency_term_is_the_mean_squared_score_gap_of_two_views(scenes)
 def test_training_with_consistency_narrows_the_gap_between_symmetries(scenes, tmp_path):
     """The same tiny run with two views per volume, with and without weight on their gap: with it, the
     trained model's scores differ less from one symmetry to another. (The second view alone narrows the
-    gap too, so both runs have it: measured 0.0096 with weight 1e-9, 0.0046 with 50, 0.0145 one view.)"""
+    gap too, so both runs have it: measured 0.0096 with weight 0, 0.0046 with 50, 0.0145 one view.)"""
     ds = SceneVolumes(scene_files(scenes), None, augment=False, seed=0)
     spreads = {}
-    for weight in (1e-9, 50.0):
-        train(tiny_config(epochs=3, consistency=weight), scenes, tmp_path / f"c{weight}")
+    for weight in (0.0, 50.0):
+        train(tiny_config(epochs=3, symmetry_views=2, consistency=weight), scenes, tmp_path / f"c{weight}")
         model = load_model(tmp_path / f"c{weight}" / "checkpoints" / "last.pt")[0].eval()
         gaps = []
         for i in range(len(ds)):
             s = symmetric_scores(model, ds[i]["tsdf"][0], ds[i]["pairs"], count=8, each=True)
             gaps.append((s - s.mean(0)).abs().mean())
         spreads[weight] = torch.stack(gaps).mean().item()
-    assert spreads[50.0] < 0.7 * spreads[1e-9], spreads
+    assert spreads[50.0] < 0.7 * spreads[0.0], spreads
 
 
-def test_consistency_needs_a_square_grid(tmp_path):
+def test_two_views_need_a_square_grid_and_consistency_needs_two_views(tmp_path):
     write_scenes(tmp_path / "d", 2, shape=(24, 20, 16))
-    with pytest.raises(ConfigError, match="train.consistency needs a grid square"):
-        train(tiny_config(epochs=1, consistency=1.0), tmp_path / "d", tmp_path / "run")
+    with pytest.raises(ConfigError, match="train.symmetry_views = 2 needs a grid square"):
+        train(tiny_config(epochs=1, symmetry_views=2), tmp_path / "d", tmp_path / "run")
+    with pytest.raises(ConfigError, match="train.consistency .* needs train.symmetry_views = 2"):
+        tiny_config(consistency=1.0)
+    with pytest.raises(ConfigError, match="train.symmetry_views must be 1 or 2, got 3"):
+        tiny_config(symmetry_views=3)

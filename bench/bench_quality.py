@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpn_data.config import load_config  # noqa: E402
 from cpn_data.grid import Grid  # noqa: E402
+from cpn_data.scene_labels import NEGATIVE_KINDS, negative_kinds  # noqa: E402
 from cpn_data.store import read_scene_volume, scene_object_names, scene_stats, scene_volume_keys  # noqa: E402
 from cpn_data.tsdf import gaussian_smooth  # noqa: E402
 from cpn_eval.detect import DEFAULT_CHECKPOINT  # noqa: E402
@@ -88,19 +89,6 @@ def report(cpn: np.ndarray, anti: np.ndarray, labels: np.ndarray, anti_threshold
                          "antipodal": summary(anti[idx], labels[idx], anti_threshold)}}
 
 
-KINDS = ("collision", "label", "mismatched", "hard")  # the order of a volume's negatives (cpn_data.scene_labels)
-
-
-def negative_kinds(pos: np.ndarray, neg: np.ndarray, label_stats: dict) -> np.ndarray | None:
-    """(P + Q,) 0 for positives and 1 + the index in KINDS for negatives; None when the volume's pairs
-    are not the all-views set the counts describe. Scenes made before the hard mismatched negatives count none."""
-    counts = [label_stats.get(f"neg_{k}", -1) for k in ("collision", "label", "mismatch")]
-    counts.append(label_stats.get("neg_hard", 0))
-    if len(pos) != label_stats.get("positives", -1) or len(neg) != sum(counts) or min(counts) < 0:
-        return None
-    return np.repeat(np.arange(len(KINDS) + 1), [len(pos)] + counts).astype(np.int8)
-
-
 def kind_report(cpn: np.ndarray, anti: np.ndarray, kinds: np.ndarray, free: np.ndarray | None = None) -> dict:
     """Per negative kind: its share of the negatives and of the CPN's false positives (score >= 0.5), and
     the AP of positives against that kind alone and against all negatives but it; with ``free`` (which
@@ -110,7 +98,7 @@ def kind_report(cpn: np.ndarray, anti: np.ndarray, kinds: np.ndarray, free: np.n
     out = {"pairs": int(len(kinds)), "cpn_false_positives": int(fp.sum())}
     if free is not None:
         out["positives_with_free_approach"] = round(float(free[pos].mean()), 4) if pos.any() else None
-    for i, name in enumerate(KINDS, start=1):
+    for i, name in enumerate(NEGATIVE_KINDS, start=1):
         if not (kinds == i).any():  # say, hard mismatched negatives in scenes made before them
             out[name] = {"negatives": 0}
             continue
@@ -174,7 +162,7 @@ def main() -> None:
             tsdf, pos, neg, g = read_scene_volume(path, n)
             grid = Grid(tuple(float(v) for v in g["origin"]), tuple(tsdf.shape), g["voxel_size"])
             pairs = np.concatenate([pos, neg])
-            k = negative_kinds(pos, neg, label_stats)
+            k = negative_kinds(len(pos), len(neg), label_stats)
             kinds.append(np.full(len(pairs), -1, np.int8) if k is None else k)
             labels.append(np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.uint8))
             fit = hand_fit(torch.from_numpy(tsdf), grid, torch.from_numpy(pairs.astype(np.float32))) \

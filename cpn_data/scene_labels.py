@@ -285,6 +285,23 @@ def hard_mismatched_pairs(rng: np.random.Generator, p1, g, n1, n2, pool, pool_no
     return _repair(rng, p1, n1, pool, pool_normals, count, max_width, min_width, friction, accept)
 
 
+NEGATIVE_KINDS = ("collision", "label", "mismatched", "hard")  # the order of a volume's negatives
+
+
+def negative_kinds(num_pos: int, num_neg: int, label_stats: dict) -> np.ndarray | None:
+    """(num_pos + num_neg,) int8: 0 for positives, 1 + the index in NEGATIVE_KINDS for negatives.
+
+    label_stats: a scene's counts for the pairs of all its views (``neg_collision``, ``neg_label``,
+    ``neg_mismatch``, ``neg_hard``; scenes made before the hard mismatched negatives count none).
+    None when the counts do not describe these pairs (a volume of fewer views).
+    """
+    counts = [label_stats.get(f"neg_{k}", -1) for k in ("collision", "label", "mismatch")]
+    counts.append(label_stats.get("neg_hard", 0))
+    if num_pos != label_stats.get("positives", -1) or num_neg != sum(counts) or min(counts) < 0:
+        return None
+    return np.repeat(np.arange(len(NEGATIVE_KINDS) + 1), [num_pos] + counts).astype(np.int8)
+
+
 # ------------------------------------------------------------------ the whole scene
 
 

@@ -8,7 +8,9 @@
 - ``<scene>_tsdf.png``: horizontal and vertical slices of the clean and the
   noisy TSDF.
 - ``<scene>_pairs.png``: the surface of the fused TSDF (marching cubes) with
-  positive (green) and negative (red) contact pairs (figures 7-10).
+  positive (green) and negative contact pairs (figures 7-10), the negatives
+  coloured by kind (every approach colliding red, labelled 0 on the object
+  purple, mismatched orange, hard mismatched gold).
 """
 from __future__ import annotations
 
@@ -19,11 +21,13 @@ import numpy as np
 
 from cpn_data.errors import CpnError
 from cpn_data.grid import Grid
+from cpn_data.scene_labels import NEGATIVE_KINDS, negative_kinds
 from cpn_data.store import read_scene
 
 MAX_VIEWS = 6  # rows of the views figure
 MAX_PAIRS = 300  # pairs drawn per class
 MAX_FACES = 40000  # surface triangles drawn
+KIND_COLOURS = dict(zip(NEGATIVE_KINDS, ("red", "mediumorchid", "darkorange", "gold")))  # negatives by kind
 PALETTE = [(0.85, 0.37, 0.3), (0.3, 0.6, 0.85), (0.95, 0.75, 0.25), (0.45, 0.75, 0.4), (0.7, 0.45, 0.8),
            (0.95, 0.55, 0.2), (0.4, 0.8, 0.8), (0.8, 0.8, 0.45)]
 
@@ -158,16 +162,25 @@ def _pairs_figure(sc, path: Path) -> None:
     shade = 0.35 + 0.6 * np.abs(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])[:, 2]) / np.maximum(
         np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1), 1e-12)
     lo, hi = np.asarray(grid.origin), np.asarray(grid.origin) + np.asarray(grid.shape) * grid.voxel_size
-    for i, (name, pairs, colour) in enumerate((("positive", sc.pos, "limegreen"), ("negative", sc.neg, "red"))):
+    kinds = negative_kinds(len(sc.pos), len(sc.neg), sc.stats.get("label_stats", {}))
+    neg_colours = np.full(len(sc.neg), "red", dtype=object) if kinds is None else \
+        np.asarray(list(KIND_COLOURS.values()), dtype=object)[kinds[len(sc.pos):] - 1]
+    panels = (("positive", sc.pos, np.full(len(sc.pos), "limegreen", dtype=object)), ("negative", sc.neg, neg_colours))
+    for i, (name, pairs, colours) in enumerate(panels):
         ax = fig.add_subplot(1, 2, i + 1, projection="3d")
         if len(tris):
             ax.add_collection3d(Poly3DCollection(tris, facecolors=np.repeat(shade[:, None], 3, 1), edgecolor="none",
                                                  alpha=0.55))
-        sel = pairs if len(pairs) <= MAX_PAIRS else pairs[rng.choice(len(pairs), MAX_PAIRS, replace=False)]
+        pick = np.arange(len(pairs)) if len(pairs) <= MAX_PAIRS else rng.choice(len(pairs), MAX_PAIRS, replace=False)
+        sel, colour = pairs[pick], list(colours[pick])
         seg = grid.voxel_to_world(np.asarray(sel, dtype=np.float64))
         if len(seg):
             ax.add_collection3d(Line3DCollection(seg, colors=colour, linewidths=1.0))
-            ax.scatter(*seg.reshape(-1, 3).T, s=2, c=colour, depthshade=False)
+            ax.scatter(*seg.reshape(-1, 3).T, s=2, c=np.repeat(colour, 2), depthshade=False)
+        if name == "negative" and kinds is not None:  # which colour is which kind
+            for kind, c in KIND_COLOURS.items():
+                ax.plot([], [], color=c, label=f"{kind} ({int((kinds == 1 + NEGATIVE_KINDS.index(kind)).sum())})")
+            ax.legend(loc="upper left", fontsize=7)
         ax.set_xlim(lo[0], hi[0])
         ax.set_ylim(lo[1], hi[1])
         ax.set_zlim(0.0, 0.5 * (hi[0] - lo[0]))

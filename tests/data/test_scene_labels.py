@@ -10,7 +10,7 @@ from cpn_data.geometry import approach_basis, grasp_frames, invert_transform, ma
 from cpn_data.grid import Grid
 from cpn_data.hand_sweep import HandSweep
 from cpn_data.scene_labels import DEPTH_STEP, PullBack, SceneObject, hard_mismatched_pairs, label_scene, \
-    mismatched_pairs, scene_free, scene_pairs, surface_mask, table_collisions, world_pairs
+    mismatched_pairs, negative_kinds, scene_free, scene_pairs, surface_mask, table_collisions, world_pairs
 from cpn_data.scenes import fuse, render_views, scene_tray
 from cpn_data.simulation import World
 from cpn_data.store import ObjectLabels
@@ -284,8 +284,17 @@ def test_each_volume_gets_the_pairs_its_own_views_saw():
     assert len(unseen) > 100 and np.mean(unseen[:, 0] > cx) > 0.6  # mostly on the far (+x) side (75 %)
 
 
-def test_quality_bench_splits_negatives_by_kind_hard_ones_last():
-    """bench/bench_quality.py reads a volume's negatives in the order label_scene writes them."""
+def test_negative_kinds_follow_the_order_label_scene_writes():
+    """bench_quality's breakdown and show-scene's colours read a volume's negatives by these counts."""
+    stats = dict(positives=2, neg_collision=1, neg_label=2, neg_mismatch=3, neg_hard=1)
+    assert negative_kinds(2, 7, stats).tolist() == [0, 0, 1, 2, 2, 3, 3, 3, 4]
+    old = dict(stats, neg_mismatch=4)
+    del old["neg_hard"]  # a scene made before the hard ones: none of them
+    assert negative_kinds(2, 7, old).tolist() == [0, 0, 1, 2, 2, 3, 3, 3, 3]
+    assert negative_kinds(2, 6, stats) is None  # not the all-views set
+
+
+def test_quality_bench_reports_a_kind_without_negatives_as_empty():
     import importlib.util
     from pathlib import Path
 
@@ -293,14 +302,9 @@ def test_quality_bench_splits_negatives_by_kind_hard_ones_last():
         "bench_quality", Path(__file__).resolve().parents[2] / "bench" / "bench_quality.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    pos, neg = np.zeros((2, 2, 3)), np.zeros((7, 2, 3))
-    stats = dict(positives=2, neg_collision=1, neg_label=2, neg_mismatch=3, neg_hard=1)
-    assert bench.negative_kinds(pos, neg, stats).tolist() == [0, 0, 1, 2, 2, 3, 3, 3, 4]
-    old = dict(stats, neg_mismatch=4)
-    del old["neg_hard"]  # a scene made before the hard ones: none of them
-    assert bench.negative_kinds(pos, neg, old).tolist() == [0, 0, 1, 2, 2, 3, 3, 3, 3]
-    assert bench.negative_kinds(pos, neg[:6], stats) is None  # not the all-views set
     kinds = np.array([0, 0, 1, 2, 2, 3, 3, 3, 3])
     cpn = np.array([0.9, 0.8, 0.1, 0.95, 0.2, 0.1, 0.1, 0.1, 0.1])
     report = bench.kind_report(cpn, cpn, kinds)
     assert report["hard"] == {"negatives": 0} and report["label"]["share_of_cpn_false_positives"] == 1.0
+    # the positives at 0.9 and 0.8 under the label negative at 0.95: precision 1/2 then 2/3
+    assert report["label"]["cpn_ap_alone"] == round((1 / 2 + 2 / 3) / 2, 4)

@@ -118,6 +118,29 @@ class MLPBlock(nn.Module):
         return self.act(self.fc(x))
 
 
+class Blur3D(nn.Module):
+    """A fixed binomial [1, 2, 1] / 4 blur along each axis, per channel, with replicated borders.
+
+    Before a stride-2 convolution it removes what the subsampling would alias
+    (anti-aliased downsampling): without it, the features of a scene shifted by
+    one voxel are not those of the original shifted, so a pair's score depends
+    on where its object lies on the lattice of the deepest stride. Symmetric
+    about each voxel, so voxel j of the strided level stays on input voxel 2j.
+    No parameters: a checkpoint loads with it on or off.
+    """
+
+    def forward(self, x):  # (B, C, nx, ny, nz) -> the same shape
+        k = torch.tensor([0.25, 0.5, 0.25], dtype=x.dtype, device=x.device)
+        C = x.shape[1]
+        for axis in range(3):
+            shape = [1, 1, 1]
+            shape[axis] = 3
+            pad = [0, 0, 0, 0, 0, 0]
+            pad[4 - 2 * axis:6 - 2 * axis] = [1, 1]  # F.pad lists the last axis first
+            x = F.conv3d(F.pad(x, pad, mode="replicate"), k.view(1, 1, *shape).expand(C, 1, *shape), groups=C)
+        return x
+
+
 class Encoder(nn.Module):
     """Optional full-resolution stem, then stride-2 levels; returns every level's output, fine to coarse."""
 
@@ -131,11 +154,12 @@ class Encoder(nn.Module):
             blocks = [ConvBlock3D(cin, cout, 2, g, a)] + [ConvBlock3D(cout, cout, 1, g, a) for _ in range(cfg.blocks)]
             self.levels.append(nn.Sequential(*blocks))
             cin = cout
+        self.blur = Blur3D() if cfg.antialias else nn.Identity()  # before each level's stride
 
     def forward(self, x):
         outs = [self.stem(x) if self.stem is not None else x]  # stride 1: the stem, or the TSDF itself
         for level in self.levels:
-            outs.append(level(outs[-1]))  # (B, C_l, n / 2**l...)
+            outs.append(level(self.blur(outs[-1])))  # (B, C_l, n / 2**l...)
         return outs
 
 

@@ -7,7 +7,7 @@ import torch
 
 from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, ConfigError, ModelConfig, load_config
 from cpn_data.grid import trilinear
-from cpn_train.model import CPN, ConvBlock3D, level_coordinate, pair_geometry, sample_features, upsample_to
+from cpn_train.model import CPN, Blur3D, ConvBlock3D, level_coordinate, pair_geometry, sample_features, upsample_to
 
 from tests.train.train_fixtures import TINY_MODEL
 
@@ -115,6 +115,55 @@ def test_every_level_reads_a_linear_field_exactly_where_the_contact_is():
     # the cell-centred map of a pooled grid would be off here by (s - 1) / 2 input voxels
     wrong = sample_features(feats[0], (u + 0.5) / 4 - 0.5, stride=1)[0, :, 0]  # read at c = (u + 0.5) / 4 - 0.5
     assert (wrong - (u[0] @ a + b)).abs().mean() > 0.3
+
+
+def test_blur_keeps_a_linear_field_and_its_alignment():
+    """Blur3D is symmetric about each voxel: a linear field passes unchanged away from the borders, so
+    the anti-aliased encoder still reads f(u) where the contact is (the test above, with the blur)."""
+    shape = (32, 24, 16)
+    a, b = torch.tensor([0.3, -0.2, 0.5]), 1.0
+    grid = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in shape], indexing="ij"), -1)
+    tsdf = (grid @ a + b)[None, None]
+    blurred = Blur3D()(tsdf)
+    torch.testing.assert_close(blurred[..., 1:-1, 1:-1, 1:-1], tsdf[..., 1:-1, 1:-1, 1:-1], rtol=0, atol=1e-5)
+    spike = torch.zeros(1, 2, 5, 5, 5)
+    spike[0, 1, 2, 2, 2] = 1.0
+    out = Blur3D()(spike)
+    assert out[0, 0].abs().max() == 0 and abs(out[0, 1].sum().item() - 1.0) < 1e-6  # per channel, sum kept
+    assert abs(out[0, 1, 2, 2, 2].item() - 0.5 ** 3) < 1e-6 and abs(out[0, 1, 1, 2, 2].item() - 0.5 ** 2 * 0.25) < 1e-6
+    cfg = ModelConfig(encoder=(2, 2, 2), decoder=(2, 2, 2), feature_levels=3, mlp=(4,), groups=0, slope=1.0,
+                      antialias=True)
+    model = _pass_through(CPN(cfg))
+    shape = (64, 48, 40)  # the borders, where replicating differs from the field, reach a coarse voxel inwards
+    grid = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in shape], indexing="ij"), -1)
+    tsdf = (grid @ a + b)[None, None]
+    u = torch.tensor([20.0, 18.0, 16.0]) + torch.rand(1, 200, 3, generator=torch.Generator().manual_seed(1)) * 6
+    for f, s in zip(model.encode(tsdf), model.strides):
+        torch.testing.assert_close(sample_features(f, u, s)[0, :, 0], u[0] @ a + b, rtol=0, atol=1e-4)
+
+
+def test_antialiased_scores_move_less_when_the_scene_moves_by_whole_voxels():
+    """The same weights with and without the blur (it has none of its own): rolling a sphere's TSDF and
+    its pairs by 1-8 voxels changes the plain network's logits by about 0.7-1.2 of their spread over the
+    pairs, the anti-aliased one's by 0.1-0.3 (measured at initialisation, default profile)."""
+    torch.manual_seed(0)
+    cfg = load_config(DEFAULT_CONFIG).model
+    plain = CPN(cfg).eval()
+    blurred = CPN(dataclasses.replace(cfg, antialias=True)).eval()
+    blurred.load_state_dict(plain.state_dict())
+    shape = (64, 64, 48)
+    grid = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in shape], indexing="ij"), -1)
+    c = torch.tensor([30.3, 31.7, 10.2])
+    tsdf = (((grid - c).norm(dim=-1) - 8.0) / 2).clamp(-1, 1)[None, None]
+    u = c + 8.0 * torch.nn.functional.normalize(torch.randn(200, 3, generator=torch.Generator().manual_seed(2)), dim=-1)
+    pairs = torch.stack([u, 2 * c - u], 1)[None]
+    change = {}
+    for name, model in (("plain", plain), ("blurred", blurred)):
+        with torch.no_grad():
+            base = model(tsdf, pairs)
+            moved = [model(torch.roll(tsdf, s, dims=2), pairs + torch.tensor([float(s), 0, 0])) for s in range(1, 9)]
+        change[name] = torch.stack([(m - base).abs().mean() for m in moved]).mean().item() / base.std().item()
+    assert change["blurred"] < 0.5 * change["plain"], change
 
 
 def test_forward_shapes_batch_independence_and_symmetry():

@@ -9,6 +9,7 @@ from cpn_data.config import load_config
 from cpn_eval.detect import DEFAULT_CHECKPOINT
 from cpn_train.checkpoint import load_model
 from cpn_train.hand_fit import HandFit
+from cpn_train.symmetry import symmetric_scores
 from tests.eval.synthetic import cube_on_table
 
 
@@ -20,18 +21,21 @@ def test_shipped_checkpoint_matches_default_profile():
     assert meta["tsdf_config"].voxel_size == cfg.tsdf.voxel_size
     assert meta["tsdf_config"].truncation == cfg.tsdf.truncation
     # validation over every labelled pair of its held-out scenes: AP at the data's own class balance
-    # (about 6 % positive; chance is 0.06) and on a balanced resample
-    assert meta["metrics"]["val_ap"] > 0.7 and meta["metrics"]["val_balanced_ap"] > 0.95
+    # (6.2 % positive, the hard mismatched negatives among the rest; chance is 0.06) and on a balanced
+    # resample. On the test pairs of the older labels, without hard negatives, it scores 0.747 (README)
+    assert meta["metrics"]["val_ap"] > 0.65 and meta["metrics"]["val_balanced_ap"] > 0.95
 
 
 # the model with the hand-fit input (README: "Hand fit, measured"): not the default yet
 HAND_FIT_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_hand_fit.pt")
 
 
-def test_hand_fit_checkpoint_reads_the_hand_fit_and_beats_the_default_on_validation():
+def test_hand_fit_checkpoint_reads_the_hand_fit_and_learnt():
     model, meta = load_model(HAND_FIT_CHECKPOINT)
     assert meta["model_config"] == dataclasses.replace(load_config().model, hand_fit=8)  # else the default profile
-    assert meta["metrics"]["val_ap"] > load_model(DEFAULT_CHECKPOINT)[1]["metrics"]["val_ap"] + 0.03
+    # its validation scenes carry the labels from before the depth rule, where the default of that time
+    # (git 45bcba6) scored 0.724
+    assert meta["metrics"]["val_ap"] > 0.75
 
 
 # the default profile fine-tuned on scenes with the current labels (README: "Retrained on the current
@@ -45,15 +49,16 @@ def test_current_labels_checkpoint_matches_default_profile_and_learnt_the_grasp_
     assert meta["model_config"] == load_config().model
     # its validation scenes carry the depth rule and the table rule (6.6 % positive)
     assert meta["metrics"]["val_ap"] > 0.72 and meta["metrics"]["val_balanced_ap"] > 0.96
-    s, before = _cube_scores(CURRENT_LABELS_CHECKPOINT), _cube_scores(DEFAULT_CHECKPOINT)
+    s = _cube_scores(CURRENT_LABELS_CHECKPOINT)
     assert s["across_x"] > 0.8 and s["top_to_side"] < 0.2 and s["across_x_low"] < 0.2
     # contacts 8 mm up, which the grasp depth lets the hand take (it moves back), are no longer table
-    # collisions to it; the default, trained before the depth rule, still scores them low
-    assert before["across_x_8mm"] < 0.3 and s["across_x_8mm"] > before["across_x_8mm"] + 0.2
+    # collisions to it (0.59); the default of git 45bcba6, trained before the depth rule, scored them 0.14
+    assert s["across_x_8mm"] > 0.4
 
 
-def _cube_scores(checkpoint) -> dict:
-    """The checkpoint's scores of named pairs on an analytic 4 cm cube resting on the table, seen from the top."""
+def _cube_scores(checkpoint, symmetries: bool = False) -> dict:
+    """The checkpoint's scores of named pairs on an analytic 4 cm cube resting on the table, seen from the top;
+    with ``symmetries``, (8,) scores per pair: the cube under each of the grid's turns and mirrors."""
     model, _ = load_model(checkpoint)
     vol = cube_on_table(0.04, view="top")
     c = np.array([0.192, 0.192, 0.02])  # the cube's centre
@@ -68,6 +73,9 @@ def _cube_scores(checkpoint) -> dict:
     u = torch.from_numpy(np.stack([vol.grid.world_to_voxel(np.array(p)) for p in pairs.values()]).astype(np.float32))
     tsdf = torch.as_tensor(np.asarray(vol.tsdf), dtype=torch.float32)
     fit = HandFit(model.cfg.hand_fit, load_config())(tsdf, vol.grid, u)[None] if model.cfg.hand_fit else None
+    if symmetries:
+        return dict(zip(pairs, symmetric_scores(model, tsdf, u, None if fit is None else fit[0], count=8,
+                                                each=True).T.tolist()))
     with torch.no_grad():
         return dict(zip(pairs, torch.sigmoid(model(tsdf[None, None], u[None], fit))[0].tolist()))
 
@@ -79,3 +87,13 @@ def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
     assert s["across_x"] > 0.8 and s["across_y_high"] > 0.8
     assert s["diagonal"] < 0.5
     assert s["top_to_side"] < 0.2 and s["across_x_low"] < 0.2
+
+
+def test_default_checkpoint_learnt_the_cone_and_the_grasp_depth_in_every_orientation():
+    """Trained with hard mismatched negatives and two symmetry views per volume (README, "Hard mismatched
+    negatives"): the pair 34 deg off the normals scored 0.00-0.07 under the 8 turns and mirrors (the model
+    it was fine-tuned from: up to 0.72), the pairs across 0.94-0.96, the pair 8 mm up 0.70-0.71."""
+    s = _cube_scores(DEFAULT_CHECKPOINT, symmetries=True)
+    assert max(s["diagonal"]) < 0.2 and max(s["top_to_side"]) < 0.1 and max(s["across_x_low"]) < 0.1
+    assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.9
+    assert min(s["across_x_8mm"]) > 0.5

@@ -193,7 +193,8 @@ def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
     stored["train"].setdefault("natural_fraction", 0.0)  # runs from before the setting drew balanced pairs
     stored["train"].setdefault("consistency", 0.0)  # ... and from before consistency had no such term
     stored["train"].setdefault("symmetry_views", 2 if stored["train"]["consistency"] > 0 else 1)  # it came with one
-    stored["model"] = {"pair_geometry": False, "hand_fit": 0, **stored["model"]}  # ... and read no extra inputs
+    stored["model"] = {"pair_geometry": False, "hand_fit": 0, "antialias": False,  # ... read no extra inputs
+                       **stored["model"]}  # and did not blur
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
                          ignore=RESUMABLE)
     if diff:

@@ -214,10 +214,12 @@ def test_resume_refuses_other_settings_and_mismatched_weights(scenes, tiny_toml,
 def test_a_run_from_before_natural_fraction_resumes(scenes, tmp_path):
     run = tmp_path / "run"
     train(tiny_config(epochs=1), scenes, run, device="cpu")
-    # a run from before train.natural_fraction existed resumes (it drew balanced pairs: 0) and picks its best afresh
+    # a run from before train.natural_fraction existed resumes (it drew balanced pairs: 0) and picks its best afresh;
+    # so does one from before train.symmetry_views and model.antialias (one view, no blur)
     last = run / "checkpoints" / "last.pt"
     state = torch.load(last, weights_only=True)
     del state["train_state"]["train_config"]["natural_fraction"], state["train_state"]["best_metric"]
+    del state["train_state"]["train_config"]["symmetry_views"], state["config"]["model"]["antialias"]
     state["train_state"]["best"] = 2.0  # an AP no run can beat
     torch.save(state, last)
     old = dataclasses.replace(tiny_config(epochs=2), train=dataclasses.replace(tiny_config(epochs=2).train,

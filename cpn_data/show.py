@@ -142,6 +142,17 @@ def _tsdf_figure(sc, path: Path) -> None:
     plt.close(fig)
 
 
+def negative_colours(kinds: np.ndarray | None, num_pos: int, num_neg: int) -> np.ndarray:
+    """(num_neg,) colour names of a volume's negatives, KIND_COLOURS by kind.
+
+    kinds: :func:`negative_kinds` of the volume, (num_pos + num_neg,), or None
+    where the kinds are not known (a per-view set): then every negative is red.
+    """
+    if kinds is None:
+        return np.full(num_neg, "red", dtype=object)
+    return np.asarray(list(KIND_COLOURS.values()), dtype=object)[kinds[num_pos:] - 1]
+
+
 def _pairs_figure(sc, path: Path) -> None:
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
@@ -163,8 +174,7 @@ def _pairs_figure(sc, path: Path) -> None:
         np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1), 1e-12)
     lo, hi = np.asarray(grid.origin), np.asarray(grid.origin) + np.asarray(grid.shape) * grid.voxel_size
     kinds = negative_kinds(len(sc.pos), len(sc.neg), sc.stats.get("label_stats", {}))
-    neg_colours = np.full(len(sc.neg), "red", dtype=object) if kinds is None else \
-        np.asarray(list(KIND_COLOURS.values()), dtype=object)[kinds[len(sc.pos):] - 1]
+    neg_colours = negative_colours(kinds, len(sc.pos), len(sc.neg))
     panels = (("positive", sc.pos, np.full(len(sc.pos), "limegreen", dtype=object)), ("negative", sc.neg, neg_colours))
     for i, (name, pairs, colours) in enumerate(panels):
         ax = fig.add_subplot(1, 2, i + 1, projection="3d")

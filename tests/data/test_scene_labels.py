@@ -308,3 +308,13 @@ def test_quality_bench_reports_a_kind_without_negatives_as_empty():
     assert report["hard"] == {"negatives": 0} and report["label"]["share_of_cpn_false_positives"] == 1.0
     # the positives at 0.9 and 0.8 under the label negative at 0.95: precision 1/2 then 2/3
     assert report["label"]["cpn_ap_alone"] == round((1 / 2 + 2 / 3) / 2, 4)
+
+
+def test_show_scene_colours_each_negative_by_its_kind():
+    from cpn_data.show import KIND_COLOURS, negative_colours
+    stats = dict(positives=2, neg_collision=1, neg_label=2, neg_mismatch=3, neg_hard=1)
+    colours = negative_colours(negative_kinds(2, 7, stats), 2, 7).tolist()
+    c = KIND_COLOURS
+    assert colours == [c["collision"]] + [c["label"]] * 2 + [c["mismatched"]] * 3 + [c["hard"]]
+    assert len(set(c.values())) == len(c)  # four kinds, four colours
+    assert negative_colours(None, 2, 6).tolist() == ["red"] * 6  # kinds unknown (a per-view set)

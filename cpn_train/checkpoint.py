@@ -22,7 +22,7 @@ import torch
 
 from cpn_data.config import ModelConfig, TsdfConfig, config_from_dict
 from cpn_data.errors import ConfigError, InputError
-from cpn_train.model import CPN, HAND_FIT_FEATURES
+from cpn_train.model import CPN, HAND_FIT_FEATURES, NORMAL_FEATURES
 
 CHECKPOINT_FORMAT = 1
 
@@ -77,6 +77,7 @@ def model_config(state: dict, path: Path):
         model = dict(state["config"]["model"])
         model.setdefault("pair_geometry", False)  # checkpoints from before the settings read only the features
         model.setdefault("hand_fit", 0)
+        model.setdefault("pair_normals", False)
         cfg = config_from_dict({"model": model, "tsdf": state["config"]["tsdf"]})
     except (ConfigError, KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{path}: checkpoint has bad settings ({exc})") from None
@@ -96,25 +97,26 @@ def load_weights(model: torch.nn.Module, state: dict, path: Path) -> None:
         raise InputError(f"{path}: weights do not match the stored model settings ({first})") from None
 
 
-def add_inputs(weights: dict, cfg: ModelConfig, pair_geometry: bool, hand_fit: int) -> tuple[dict, ModelConfig]:
-    """A checkpoint's weights and ModelConfig, given the pair-geometry and hand-fit inputs a profile asks for.
+def add_inputs(weights: dict, cfg: ModelConfig, pair_geometry: bool, hand_fit: int,
+               pair_normals: bool = False) -> tuple[dict, ModelConfig]:
+    """A checkpoint's weights and ModelConfig, given the extra inputs a profile asks for.
 
-    For each input the weights lack and the arguments ask for (``pair_geometry``;
-    ``hand_fit`` > 0 approaches), the first MLP layer gains zero weights in that
-    input's place (:meth:`cpn_train.model.CPN.classify`: features, then the 4
-    geometry numbers, then the 3 hand-fit numbers), so the network scores every
-    pair exactly as before and learns to use the input when trained on. Inputs
-    the weights have already stay as they are.
+    For each input the weights lack and the arguments ask for (``pair_geometry``,
+    ``pair_normals``; ``hand_fit`` > 0 approaches), the first MLP layer gains
+    zero weights in that input's place (:meth:`cpn_train.model.CPN.classify`:
+    features, then the 4 geometry numbers, the 3 normal cosines, the 3 hand-fit
+    numbers), so the network scores every pair exactly as before and learns to
+    use the input when trained on. Inputs the weights have already stay as they are.
     """
-    w = weights["mlp.0.fc.weight"]  # (width, inputs)
-    first = 2 * cfg.feature_dim + 4 * cfg.pair_geometry  # where the hand-fit columns start
-    if pair_geometry and not cfg.pair_geometry:
-        w = torch.cat([w[:, :2 * cfg.feature_dim], w.new_zeros(w.shape[0], 4), w[:, 2 * cfg.feature_dim:]], dim=1)
-        cfg, first = dataclasses.replace(cfg, pair_geometry=True), first + 4
-    if hand_fit > 0 and not cfg.hand_fit:
-        w = torch.cat([w[:, :first], w.new_zeros(w.shape[0], HAND_FIT_FEATURES)], dim=1)
-        cfg = dataclasses.replace(cfg, hand_fit=int(hand_fit))
-    if w is weights["mlp.0.fc.weight"]:
+    w0 = w = weights["mlp.0.fc.weight"]  # (width, inputs)
+    at = 2 * cfg.feature_dim  # where the next input's columns go
+    for wanted, name, size in ((pair_geometry, "pair_geometry", 4), (pair_normals, "pair_normals", NORMAL_FEATURES),
+                               (hand_fit > 0, "hand_fit", HAND_FIT_FEATURES)):
+        if wanted and not getattr(cfg, name):
+            w = torch.cat([w[:, :at], w.new_zeros(w.shape[0], size), w[:, at:]], dim=1)
+            cfg = dataclasses.replace(cfg, **{name: int(hand_fit) if name == "hand_fit" else True})
+        at += size * bool(getattr(cfg, name))
+    if w is w0:
         return weights, cfg
     return {**weights, "mlp.0.fc.weight": w}, cfg
 

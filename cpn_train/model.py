@@ -8,7 +8,10 @@ contacts' features are concatenated and an MLP gives one logit per pair.
 With ``pair_geometry`` the MLP also reads the pair's own geometry (see
 :func:`pair_geometry`): the features say what the surface looks like around
 each contact, but not where the two contacts are relative to each other, i.e.
-the grasp axis and the opening width. With ``hand_fit`` it also reads, per
+the grasp axis and the opening width. With ``pair_normals`` it reads the
+three cosines of :func:`pair_normals`: how the input TSDF's normals at the two
+contacts line up with the line between them, the numbers the antipodal
+baseline ranks by. With ``hand_fit`` it also reads, per
 pair, whether the hand fits along the pair's approaches, numbers computed from
 the TSDF by :class:`cpn_train.hand_fit.HandFit` and given to :meth:`CPN.forward`.
 
@@ -30,6 +33,7 @@ import torch.nn.functional as F
 from cpn_data.config import ModelConfig
 
 HAND_FIT_FEATURES = 3  # numbers per pair that cpn_train.hand_fit.HandFit returns
+NORMAL_FEATURES = 3  # numbers per pair that pair_normals returns
 
 
 def level_coordinate(u: torch.Tensor, stride: int) -> torch.Tensor:
@@ -74,6 +78,27 @@ def pair_geometry(pairs: torch.Tensor) -> torch.Tensor:
     """
     d = (pairs[:, :, 1] - pairs[:, :, 0]).float() / GEOMETRY_SCALE
     return torch.cat([d, d.norm(dim=-1, keepdim=True)], dim=-1)
+
+
+def pair_normals(tsdf: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
+    """tsdf: (B, 1, nx, ny, nz) input TSDF; pairs: (B, P, 2, 3) continuous voxel coordinates -> (B, P, 3).
+
+    The cosines n1 . d, n2 . d and n1 . n2, where n1, n2 are the unit TSDF
+    gradients at the two contacts (central differences of the trilinear
+    field, one voxel either side; positive outside, so they point out of the
+    surface) and d the unit vector from p1 to p2, all in the volume's own
+    (isotropic) voxel axes. A pair squarely across an object gives -1, +1, -1;
+    where the TSDF is flat (truncated or unobserved) a normal is 0 and so are
+    its cosines. Swapping the contacts gives -c2, -c1, c3.
+    """
+    B, P = pairs.shape[:2]
+    u = pairs.reshape(B, 2 * P, 1, 3).float()
+    e = torch.eye(3, dtype=torch.float32, device=u.device)
+    v = sample_features(tsdf.float(), torch.cat([u + e, u - e], 2).reshape(B, 12 * P, 3))  # (B, 12P, 1)
+    v = v.view(B, 2 * P, 2, 3)
+    n = F.normalize(0.5 * (v[:, :, 0] - v[:, :, 1]), dim=-1, eps=1e-6).view(B, P, 2, 3)
+    d = F.normalize((pairs[:, :, 1] - pairs[:, :, 0]).float(), dim=-1, eps=1e-6)  # (B, P, 3)
+    return torch.stack([(n[:, :, 0] * d).sum(-1), (n[:, :, 1] * d).sum(-1), (n[:, :, 0] * n[:, :, 1]).sum(-1)], -1)
 
 
 def upsample_to(x: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
@@ -197,21 +222,29 @@ class CPN(nn.Module):
         self.decoder = Decoder(cfg)
         E, L = len(cfg.encoder), cfg.feature_levels
         self.strides = [2 ** (E - 1 - l) for l in range(len(cfg.decoder))][-L:]  # of the levels read
-        widths = [2 * cfg.feature_dim + 4 * cfg.pair_geometry + HAND_FIT_FEATURES * (cfg.hand_fit > 0)] + list(cfg.mlp)
+        widths = [2 * cfg.feature_dim + 4 * cfg.pair_geometry + NORMAL_FEATURES * cfg.pair_normals
+                  + HAND_FIT_FEATURES * (cfg.hand_fit > 0)] + list(cfg.mlp)
         self.mlp = nn.Sequential(*[MLPBlock(a, b, cfg.slope) for a, b in zip(widths[:-1], widths[1:])])
         self.head = nn.Linear(widths[-1], 1)
 
     def encode(self, tsdf: torch.Tensor) -> list[torch.Tensor]:
-        """tsdf: (B, 1, nx, ny, nz) -> the feature volumes read at contacts, coarse to fine."""
+        """tsdf: (B, 1, nx, ny, nz) -> the feature volumes read at contacts, coarse to fine.
+
+        With ``pair_normals`` the input TSDF itself comes last: :meth:`classify`
+        reads its normals at the contacts.
+        """
         if tsdf.ndim != 5 or tsdf.shape[1] != 1:
             raise ValueError(f"tsdf must be (B, 1, nx, ny, nz), got {tuple(tsdf.shape)}")
-        return self.decoder(self.encoder(tsdf))[-self.cfg.feature_levels:]
+        feats = self.decoder(self.encoder(tsdf))[-self.cfg.feature_levels:]
+        return feats + [tsdf] if self.cfg.pair_normals else feats
 
     def classify(self, feats: list[torch.Tensor], pairs: torch.Tensor,
                  hand_fit: torch.Tensor | None = None) -> torch.Tensor:
         """feats from :meth:`encode`; pairs: (B, P, 2, 3) continuous voxel coordinates; hand_fit: (B, P, 3)
         :class:`cpn_train.hand_fit.HandFit` numbers, needed exactly when ``cfg.hand_fit`` -> logits (B, P)."""
         B = feats[0].shape[0]
+        tsdf = feats[-1] if self.cfg.pair_normals else None
+        feats = feats[:-1] if self.cfg.pair_normals else feats
         if pairs.ndim != 4 or pairs.shape[0] != B or pairs.shape[2:] != (2, 3):
             raise ValueError(f"pairs must be (B={B}, P, 2, 3), got {tuple(pairs.shape)}")
         P = pairs.shape[1]
@@ -226,6 +259,9 @@ class CPN(nn.Module):
         if self.cfg.pair_geometry:
             g = pair_geometry(pairs)  # (B, P, 4); swapping the contacts turns the vector round
             x, x_swap = torch.cat([x, g], -1), torch.cat([x_swap, -g[..., :3], g[..., 3:]], -1)
+        if self.cfg.pair_normals:
+            c = pair_normals(tsdf, pairs)  # (B, P, 3); swapping the contacts gives -c2, -c1, c3
+            x, x_swap = torch.cat([x, c], -1), torch.cat([x_swap, -c[..., 1:2], -c[..., 0:1], c[..., 2:]], -1)
         if hand_fit is not None:  # the same for both contact orders
             h = hand_fit.to(x.dtype)
             x, x_swap = torch.cat([x, h], -1), torch.cat([x_swap, h], -1)

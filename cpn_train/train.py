@@ -193,7 +193,7 @@ def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
     stored["train"].setdefault("natural_fraction", 0.0)  # runs from before the setting drew balanced pairs
     stored["train"].setdefault("consistency", 0.0)  # ... and from before consistency had no such term
     stored["train"].setdefault("symmetry_views", 2 if stored["train"]["consistency"] > 0 else 1)  # it came with one
-    stored["model"] = {"pair_geometry": False, "hand_fit": 0, "antialias": False,  # ... read no extra inputs
+    stored["model"] = {"pair_geometry": False, "pair_normals": False, "hand_fit": 0, "antialias": False,  # ... read no extra inputs
                        **stored["model"]}  # and did not blur
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
                          ignore=RESUMABLE)
@@ -279,7 +279,8 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
         start_from = state or (_init_state(Path(init), tsdf_cfg) if init is not None else None)
         model_cfg = model_config(start_from, init or last_path)[0] if start_from else cfg.model
         if init is not None and not state:  # inputs the profile asks for and the model lacks
-            weights, model_cfg = add_inputs(start_from["model"], model_cfg, cfg.model.pair_geometry, cfg.model.hand_fit)
+            weights, model_cfg = add_inputs(start_from["model"], model_cfg, cfg.model.pair_geometry, cfg.model.hand_fit,
+                                            cfg.model.pair_normals)
             start_from = {**start_from, "model": weights}
         torch.manual_seed(tc.seed)
         model = CPN(model_cfg).to(dev)

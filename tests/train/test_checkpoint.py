@@ -39,7 +39,8 @@ def test_a_checkpoint_from_before_the_extra_inputs_loads_without_them_and_gains_
     old = CPN(old_cfg).eval()
     save_checkpoint(tmp_path / "old.pt", old, TsdfConfig(shape=(12, 10, 8)), epoch=3, metrics={})
     state = torch.load(tmp_path / "old.pt", weights_only=True)
-    del state["config"]["model"]["pair_geometry"], state["config"]["model"]["hand_fit"]  # as before the settings
+    for key in ("pair_geometry", "hand_fit", "pair_normals"):
+        del state["config"]["model"][key]  # as before the settings
     torch.save(state, tmp_path / "old.pt")
     loaded, meta = load_model(tmp_path / "old.pt")
     assert meta["model_config"] == old_cfg
@@ -70,6 +71,14 @@ def test_a_checkpoint_from_before_the_extra_inputs_loads_without_them_and_gains_
         geo_model.load_state_dict(geo)
         torch.testing.assert_close(geo_model(tsdf, pairs, fit), fit_model(tsdf, pairs, fit), atol=1e-6, rtol=0)
         assert (fit_model(tsdf, pairs, fit) - old(tsdf, pairs)).abs().max() > 1e-4  # the hand-fit weights count
+        # the normals go after the geometry and before the hand fit, again with the same scores
+        normals, normals_cfg = add_inputs(geo, geo_cfg, pair_geometry=True, hand_fit=8, pair_normals=True)
+        assert normals_cfg == dataclasses.replace(geo_cfg, pair_normals=True)
+        w, w_geo = normals["mlp.0.fc.weight"], geo["mlp.0.fc.weight"]
+        assert w.shape[1] == w_geo.shape[1] + 3 and w[:, -6:-3].abs().max() == 0 and torch.equal(w[:, -3:], w_geo[:, -3:])
+        normals_model = CPN(normals_cfg).eval()
+        normals_model.load_state_dict(normals)
+        torch.testing.assert_close(normals_model(tsdf, pairs, fit), fit_model(tsdf, pairs, fit), atol=1e-6, rtol=0)
 
 
 def test_missing_or_bad_checkpoint_names_the_file(tmp_path):

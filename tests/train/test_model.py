@@ -1,5 +1,6 @@
 """cpn_train/model.py: trilinear retrieval, the level coordinate map, shapes, symmetry, gradients."""
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -7,7 +8,7 @@ import torch
 
 from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, ConfigError, ModelConfig, load_config
 from cpn_data.grid import trilinear
-from cpn_train.model import CPN, Blur3D, ConvBlock3D, level_coordinate, pair_geometry, sample_features, upsample_to
+from cpn_train.model import CPN, Blur3D, ConvBlock3D, level_coordinate, pair_geometry, pair_normals, sample_features, upsample_to
 
 from tests.train.train_fixtures import TINY_MODEL
 
@@ -218,6 +219,42 @@ def test_pair_geometry_tells_apart_pairs_with_the_same_contact_features():
         scores = geo(tsdf, pairs)[0]
         assert (scores[0] - scores[1]).abs() > 1e-3
         torch.testing.assert_close(geo(tsdf, pairs.flip(2))[0], scores, atol=1e-6, rtol=0)  # still symmetric
+
+
+def _slab(n: int = 32, lo: float = 10.0, hi: float = 20.0) -> torch.Tensor:
+    """(1, 1, n, n, n) TSDF (voxel units, clipped at 3) of a slab lo < x < hi: two parallel faces, normals -x and +x."""
+    x = torch.arange(n, dtype=torch.float32)[:, None, None].expand(n, n, n)
+    return torch.maximum(lo - x, x - hi).clamp(-3, 3)[None, None]
+
+
+def test_pair_normals_are_the_cosines_of_the_tsdf_normals_with_the_contact_line():
+    tsdf = _slab()
+    across = torch.tensor([[10.0, 16.0, 16.0], [20.0, 16.0, 16.0]])  # squarely across
+    t = 10.0 * math.tan(math.radians(20.0))
+    slanted = torch.tensor([[10.0, 16.0 - t / 2, 16.0], [20.0, 16.0 + t / 2, 16.0]])  # 20 deg off both normals
+    pairs = torch.stack([across, slanted])[None]
+    c = math.cos(math.radians(20.0))
+    torch.testing.assert_close(pair_normals(tsdf, pairs)[0], torch.tensor([[-1.0, 1.0, -1.0], [-c, c, -1.0]]))
+    torch.testing.assert_close(pair_normals(tsdf, pairs.flip(2))[0], torch.tensor([[-1.0, 1.0, -1.0], [-c, c, -1.0]]))
+    far = torch.tensor([[[[2.0, 16.0, 16.0], [27.0, 16.0, 16.0]]]])  # where the TSDF is flat: no normal, cosines 0
+    torch.testing.assert_close(pair_normals(tsdf, far)[0], torch.zeros(1, 3))
+
+
+def test_pair_normals_tell_a_slanted_pair_on_flat_faces_from_a_straight_one():
+    """On the two faces of a slab both pairs read the same contact features (the faces are the same all along),
+    so only the normals input can tell the 20-deg pair, which fails a 16.7-deg friction cone, from the straight one."""
+    torch.manual_seed(0)
+    tsdf = _slab()
+    t = 10.0 * math.tan(math.radians(20.0))
+    pairs = torch.tensor([[[[10.0, 16.0 - t / 2, 16.0], [20.0, 16.0 + t / 2, 16.0]],
+                           [[10.0, 16.0, 16.0], [20.0, 16.0, 16.0]]]])
+    model = CPN(TINY_MODEL).eval()
+    normals = CPN(dataclasses.replace(TINY_MODEL, pair_normals=True)).eval()
+    with torch.no_grad():
+        plain = model(tsdf, pairs)[0]
+        scores = normals(tsdf, pairs)[0]
+        torch.testing.assert_close(normals(tsdf, pairs.flip(2))[0], scores, atol=1e-6, rtol=0)  # still symmetric
+    assert (plain[0] - plain[1]).abs() < 1e-6 and (scores[0] - scores[1]).abs() > 1e-4  # measured 0 and 3e-4
 
 
 def test_hand_fit_input_is_needed_read_and_the_same_for_both_contact_orders():

@@ -169,7 +169,8 @@ def test_resume_refuses_a_model_checkpoint_and_init_fine_tunes_it(scenes, tiny_t
     plain = tmp_path / "plain.pt"
     save_checkpoint(plain, CPN(TINY_MODEL), TsdfConfig(), 1, {})
     plain_state = load_checkpoint(plain)
-    for line, key, value, columns in (("pair_geometry = true", "pair_geometry", True, 4), ("hand_fit = 4", "hand_fit", 4, 3)):
+    for line, key, value, columns in (("pair_geometry = true", "pair_geometry", True, 4), ("hand_fit = 4", "hand_fit", 4, 3),
+                                         ("pair_normals = true", "pair_normals", True, 3)):
         toml = tmp_path / f"{key}.toml"
         toml.write_text(tiny_toml.read_text().replace("[model]", f"[model]\n{line}"))
         args = [str(toml) if a == str(tiny_toml) else a for a in base]
@@ -215,11 +216,13 @@ def test_a_run_from_before_natural_fraction_resumes(scenes, tmp_path):
     run = tmp_path / "run"
     train(tiny_config(epochs=1), scenes, run, device="cpu")
     # a run from before train.natural_fraction existed resumes (it drew balanced pairs: 0) and picks its best afresh;
-    # so does one from before train.symmetry_views and model.antialias (one view, no blur)
+    # so does one from before train.symmetry_views, model.antialias and model.pair_normals (one view, no blur,
+    # no normals input)
     last = run / "checkpoints" / "last.pt"
     state = torch.load(last, weights_only=True)
     del state["train_state"]["train_config"]["natural_fraction"], state["train_state"]["best_metric"]
     del state["train_state"]["train_config"]["symmetry_views"], state["config"]["model"]["antialias"]
+    del state["config"]["model"]["pair_normals"]
     state["train_state"]["best"] = 2.0  # an AP no run can beat
     torch.save(state, last)
     old = dataclasses.replace(tiny_config(epochs=2), train=dataclasses.replace(tiny_config(epochs=2).train,

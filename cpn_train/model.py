@@ -9,9 +9,9 @@ With ``pair_geometry`` the MLP also reads the pair's own geometry (see
 :func:`pair_geometry`): the features say what the surface looks like around
 each contact, but not where the two contacts are relative to each other, i.e.
 the grasp axis and the opening width. With ``pair_normals`` it reads the
-three cosines of :func:`pair_normals`: how the input TSDF's normals at the two
-contacts line up with the line between them, the numbers the antipodal
-baseline ranks by. With ``hand_fit`` it also reads, per
+three angles of :func:`pair_normals`: how the input TSDF's normals at the two
+contacts line up with the line between them, what the antipodal baseline
+ranks by. With ``hand_fit`` it also reads, per
 pair, whether the hand fits along the pair's approaches, numbers computed from
 the TSDF by :class:`cpn_train.hand_fit.HandFit` and given to :meth:`CPN.forward`.
 
@@ -25,6 +25,8 @@ voxel s * j and u maps to the level coordinate ``c = u / s`` (see
 grid would be off by (s - 1) / 2 input voxels here).
 """
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn as nn
@@ -80,16 +82,22 @@ def pair_geometry(pairs: torch.Tensor) -> torch.Tensor:
     return torch.cat([d, d.norm(dim=-1, keepdim=True)], dim=-1)
 
 
+NORMAL_ANGLE_UNIT = math.radians(15.0)  # pair_normals gives angles in this unit: 0 squarely across, 1.1 at a 16.7-deg cone
+
+
 def pair_normals(tsdf: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
     """tsdf: (B, 1, nx, ny, nz) input TSDF; pairs: (B, P, 2, 3) continuous voxel coordinates -> (B, P, 3).
 
-    The cosines n1 . d, n2 . d and n1 . n2, where n1, n2 are the unit TSDF
+    The angles between d and -n1, between d and n2, and between n1 and -n2,
+    in units of 15 deg (NORMAL_ANGLE_UNIT), where n1, n2 are the unit TSDF
     gradients at the two contacts (central differences of the trilinear
     field, one voxel either side; positive outside, so they point out of the
     surface) and d the unit vector from p1 to p2, all in the volume's own
-    (isotropic) voxel axes. A pair squarely across an object gives -1, +1, -1;
-    where the TSDF is flat (truncated or unobserved) a normal is 0 and so are
-    its cosines. Swapping the contacts gives -c2, -c1, c3.
+    (isotropic) voxel axes. A pair squarely across an object gives 0, 0, 0; a
+    pair 20 deg off both faces 1.33, 1.33, 0. Angles, not cosines: a friction
+    cone's worth of tilt moves a cosine by only 0.04, an angle by 1.1 units.
+    Where the TSDF is flat (truncated or unobserved) a normal is 0 and its
+    angles are 90 deg (6 units). Swapping the contacts swaps the first two.
     """
     B, P = pairs.shape[:2]
     u = pairs.reshape(B, 2 * P, 1, 3).float()
@@ -98,7 +106,8 @@ def pair_normals(tsdf: torch.Tensor, pairs: torch.Tensor) -> torch.Tensor:
     v = v.view(B, 2 * P, 2, 3)
     n = F.normalize(0.5 * (v[:, :, 0] - v[:, :, 1]), dim=-1, eps=1e-6).view(B, P, 2, 3)
     d = F.normalize((pairs[:, :, 1] - pairs[:, :, 0]).float(), dim=-1, eps=1e-6)  # (B, P, 3)
-    return torch.stack([(n[:, :, 0] * d).sum(-1), (n[:, :, 1] * d).sum(-1), (n[:, :, 0] * n[:, :, 1]).sum(-1)], -1)
+    cos = torch.stack([-(n[:, :, 0] * d).sum(-1), (n[:, :, 1] * d).sum(-1), -(n[:, :, 0] * n[:, :, 1]).sum(-1)], -1)
+    return torch.acos(cos.clamp(-1.0, 1.0)) / NORMAL_ANGLE_UNIT
 
 
 def upsample_to(x: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
@@ -260,8 +269,8 @@ class CPN(nn.Module):
             g = pair_geometry(pairs)  # (B, P, 4); swapping the contacts turns the vector round
             x, x_swap = torch.cat([x, g], -1), torch.cat([x_swap, -g[..., :3], g[..., 3:]], -1)
         if self.cfg.pair_normals:
-            c = pair_normals(tsdf, pairs)  # (B, P, 3); swapping the contacts gives -c2, -c1, c3
-            x, x_swap = torch.cat([x, c], -1), torch.cat([x_swap, -c[..., 1:2], -c[..., 0:1], c[..., 2:]], -1)
+            a = pair_normals(tsdf, pairs)  # (B, P, 3); swapping the contacts swaps the first two angles
+            x, x_swap = torch.cat([x, a], -1), torch.cat([x_swap, a[..., [1, 0, 2]]], -1)
         if hand_fit is not None:  # the same for both contact orders
             h = hand_fit.to(x.dtype)
             x, x_swap = torch.cat([x, h], -1), torch.cat([x_swap, h], -1)

@@ -227,17 +227,19 @@ def _slab(n: int = 32, lo: float = 10.0, hi: float = 20.0) -> torch.Tensor:
     return torch.maximum(lo - x, x - hi).clamp(-3, 3)[None, None]
 
 
-def test_pair_normals_are_the_cosines_of_the_tsdf_normals_with_the_contact_line():
+def test_pair_normals_are_the_angles_of_the_tsdf_normals_with_the_contact_line_in_15_deg():
     tsdf = _slab()
     across = torch.tensor([[10.0, 16.0, 16.0], [20.0, 16.0, 16.0]])  # squarely across
     t = 10.0 * math.tan(math.radians(20.0))
     slanted = torch.tensor([[10.0, 16.0 - t / 2, 16.0], [20.0, 16.0 + t / 2, 16.0]])  # 20 deg off both normals
     pairs = torch.stack([across, slanted])[None]
-    c = math.cos(math.radians(20.0))
-    torch.testing.assert_close(pair_normals(tsdf, pairs)[0], torch.tensor([[-1.0, 1.0, -1.0], [-c, c, -1.0]]))
-    torch.testing.assert_close(pair_normals(tsdf, pairs.flip(2))[0], torch.tensor([[-1.0, 1.0, -1.0], [-c, c, -1.0]]))
-    far = torch.tensor([[[[2.0, 16.0, 16.0], [27.0, 16.0, 16.0]]]])  # where the TSDF is flat: no normal, cosines 0
-    torch.testing.assert_close(pair_normals(tsdf, far)[0], torch.zeros(1, 3))
+    want = torch.tensor([[0.0, 0.0, 0.0], [20 / 15, 20 / 15, 0.0]])
+    torch.testing.assert_close(pair_normals(tsdf, pairs)[0], want, atol=2e-3, rtol=0)  # acos near 1: float32
+    torch.testing.assert_close(pair_normals(tsdf, pairs.flip(2))[0], want, atol=2e-3, rtol=0)
+    far = torch.tensor([[[[2.0, 16.0, 16.0], [27.0, 16.0, 16.0]]]])  # where the TSDF is flat: no normal, 90 deg
+    torch.testing.assert_close(pair_normals(tsdf, far)[0], torch.full((1, 3), 6.0))
+    half = torch.tensor([[[[10.0, 16.0, 16.0], [15.0, 16.0, 16.0]]]])  # p2 inside the slab, 5 voxels from both faces
+    assert pair_normals(tsdf, half)[0, 0].tolist() == pytest.approx([0.0, 6.0, 6.0], abs=2e-3)
 
 
 def test_pair_normals_tell_a_slanted_pair_on_flat_faces_from_a_straight_one():
@@ -254,7 +256,7 @@ def test_pair_normals_tell_a_slanted_pair_on_flat_faces_from_a_straight_one():
         plain = model(tsdf, pairs)[0]
         scores = normals(tsdf, pairs)[0]
         torch.testing.assert_close(normals(tsdf, pairs.flip(2))[0], scores, atol=1e-6, rtol=0)  # still symmetric
-    assert (plain[0] - plain[1]).abs() < 1e-6 and (scores[0] - scores[1]).abs() > 1e-4  # measured 0 and 3e-4
+    assert (plain[0] - plain[1]).abs() < 1e-6 and (scores[0] - scores[1]).abs() > 1e-3
 
 
 def test_hand_fit_input_is_needed_read_and_the_same_for_both_contact_orders():

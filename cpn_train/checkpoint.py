@@ -104,17 +104,17 @@ def add_inputs(weights: dict, cfg: ModelConfig, pair_geometry: bool, hand_fit: i
     For each input the weights lack and the arguments ask for (``pair_geometry``,
     ``pair_normals``; ``hand_fit`` > 0 approaches), the first MLP layer gains
     zero weights in that input's place (:meth:`cpn_train.model.CPN.classify`:
-    features, then the 4 geometry numbers, the 3 normal cosines, the 3 hand-fit
+    features, then the 4 geometry numbers, the 3 normal angles, the 3 hand-fit
     numbers), so the network scores every pair exactly as before and learns to
     use the input when trained on. Inputs the weights have already stay as they are.
     """
     w0 = w = weights["mlp.0.fc.weight"]  # (width, inputs)
     at = 2 * cfg.feature_dim  # where the next input's columns go
-    for wanted, name, size in ((pair_geometry, "pair_geometry", 4), (pair_normals, "pair_normals", NORMAL_FEATURES),
-                               (hand_fit > 0, "hand_fit", HAND_FIT_FEATURES)):
-        if wanted and not getattr(cfg, name):
+    for name, value, size in (("pair_geometry", bool(pair_geometry), 4), ("pair_normals", bool(pair_normals),
+                              NORMAL_FEATURES), ("hand_fit", int(hand_fit), HAND_FIT_FEATURES)):  # column order
+        if value and not getattr(cfg, name):
             w = torch.cat([w[:, :at], w.new_zeros(w.shape[0], size), w[:, at:]], dim=1)
-            cfg = dataclasses.replace(cfg, **{name: int(hand_fit) if name == "hand_fit" else True})
+            cfg = dataclasses.replace(cfg, **{name: value})
         at += size * bool(getattr(cfg, name))
     if w is w0:
         return weights, cfg

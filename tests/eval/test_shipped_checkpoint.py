@@ -22,8 +22,9 @@ def test_shipped_checkpoint_matches_default_profile():
     assert meta["tsdf_config"].truncation == cfg.tsdf.truncation
     # validation over every labelled pair of its held-out scenes: AP at the data's own class balance
     # (6.2 % positive, the hard mismatched negatives among the rest; chance is 0.06) and on a balanced
-    # resample. On the test pairs of the older labels, without hard negatives, it scores 0.747 (README)
-    assert meta["metrics"]["val_ap"] > 0.65 and meta["metrics"]["val_balanced_ap"] > 0.95
+    # resample: 0.732 and 0.970 (the default before the pair normals: 0.675 and 0.962). On the test pairs
+    # of the older labels, without hard negatives, it scores 0.768 (README)
+    assert meta["metrics"]["val_ap"] > 0.70 and meta["metrics"]["val_balanced_ap"] > 0.96
 
 
 # the model with the hand-fit input (README: "Hand fit, measured"): not the default yet
@@ -32,7 +33,7 @@ HAND_FIT_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_hand_fit.pt")
 
 def test_hand_fit_checkpoint_reads_the_hand_fit_and_learnt():
     model, meta = load_model(HAND_FIT_CHECKPOINT)
-    assert meta["model_config"] == dataclasses.replace(load_config().model, hand_fit=8)  # else the default profile
+    assert meta["model_config"] == dataclasses.replace(load_config().model, hand_fit=8, pair_normals=False)
     # its validation scenes carry the labels from before the depth rule, where the default of that time
     # (git 45bcba6) scored 0.724
     assert meta["metrics"]["val_ap"] > 0.75
@@ -46,7 +47,7 @@ CURRENT_LABELS_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_current_labels.pt"
 
 def test_current_labels_checkpoint_matches_default_profile_and_learnt_the_grasp_depth():
     model, meta = load_model(CURRENT_LABELS_CHECKPOINT)
-    assert meta["model_config"] == load_config().model
+    assert meta["model_config"] == dataclasses.replace(load_config().model, pair_normals=False)
     # its validation scenes carry the depth rule and the table rule (6.6 % positive)
     assert meta["metrics"]["val_ap"] > 0.72 and meta["metrics"]["val_balanced_ap"] > 0.96
     s = _cube_scores(CURRENT_LABELS_CHECKPOINT)
@@ -90,10 +91,11 @@ def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
 
 
 def test_default_checkpoint_learnt_the_cone_and_the_grasp_depth_in_every_orientation():
-    """Trained with hard mismatched negatives and two symmetry views per volume (README, "Hard mismatched
-    negatives"): the pair 34 deg off the normals scored 0.00-0.07 under the 8 turns and mirrors (the model
-    it was fine-tuned from: up to 0.72), the pairs across 0.94-0.96, the pair 8 mm up 0.70-0.71."""
+    """Trained with hard mismatched negatives, two symmetry views per volume and the pair normals (README,
+    "Hard mismatched negatives" and "The shipped model with pair normals"): under the 8 turns and mirrors
+    the pair 34 deg off the normals scored 0.00-0.01 (the default before the hard negatives: up to 0.72),
+    the pairs across 0.95-0.97, the pair 8 mm up 0.87 (the default before the pair normals: 0.70-0.71)."""
     s = _cube_scores(DEFAULT_CHECKPOINT, symmetries=True)
-    assert max(s["diagonal"]) < 0.2 and max(s["top_to_side"]) < 0.1 and max(s["across_x_low"]) < 0.1
+    assert max(s["diagonal"]) < 0.1 and max(s["top_to_side"]) < 0.1 and max(s["across_x_low"]) < 0.1
     assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.9
-    assert min(s["across_x_8mm"]) > 0.5
+    assert min(s["across_x_8mm"]) > 0.8

@@ -99,7 +99,8 @@ def test_every_level_reads_a_linear_field_exactly_where_the_contact_is():
     # end to end over encoder, upsampling and retrieval: with pass-through convolutions (no norm,
     # identity activation) every decoder level holds the input's linear field, so the feature read at
     # u must be f(u) at every level; a wrong level coordinate (e.g. (u + 0.5) / s - 0.5) shifts it
-    cfg = ModelConfig(encoder=(2, 2, 2), decoder=(2, 2, 2), feature_levels=3, mlp=(4,), groups=0, slope=1.0)
+    cfg = ModelConfig(encoder=(2, 2, 2), decoder=(2, 2, 2), feature_levels=3, mlp=(4,), groups=0, slope=1.0,
+                      pair_normals=False)  # encode returns the feature levels only
     model = _pass_through(CPN(cfg))
     shape = (32, 24, 16)
     a, b = torch.tensor([0.3, -0.2, 0.5]), 1.0
@@ -133,7 +134,7 @@ def test_blur_keeps_a_linear_field_and_its_alignment():
     assert out[0, 0].abs().max() == 0 and abs(out[0, 1].sum().item() - 1.0) < 1e-6  # per channel, sum kept
     assert abs(out[0, 1, 2, 2, 2].item() - 0.5 ** 3) < 1e-6 and abs(out[0, 1, 1, 2, 2].item() - 0.5 ** 2 * 0.25) < 1e-6
     cfg = ModelConfig(encoder=(2, 2, 2), decoder=(2, 2, 2), feature_levels=3, mlp=(4,), groups=0, slope=1.0,
-                      antialias=True)
+                      antialias=True, pair_normals=False)
     model = _pass_through(CPN(cfg))
     shape = (64, 48, 40)  # the borders, where replicating differs from the field, reach a coarse voxel inwards
     grid = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in shape], indexing="ij"), -1)

@@ -89,7 +89,8 @@ def write_scenes(out: Path, count: int = 4, seed: int = 0, **kwargs) -> list[Pat
     return paths
 
 
-TINY_MODEL = ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16, 16), groups=2)
+# a plain model, without the default profile's pair normals: the tests that need an extra input add it
+TINY_MODEL = ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16, 16), groups=2, pair_normals=False)
 TINY_TRAIN = TrainConfig(epochs=2, batch_size=2, lr=5e-3, pairs_per_volume=32, val_fraction=0.25, seed=0)
 
 
@@ -105,6 +106,7 @@ TINY_TOML = textwrap.dedent("""
     feature_levels = 2
     mlp = [16, 16]
     groups = 2
+    pair_normals = false
 
     [train]
     epochs = 2

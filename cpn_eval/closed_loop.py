@@ -14,7 +14,8 @@ frame adds views of the scene). Below that height the target becomes the
 full pre-grasp pose of the current best grasp, planning stops, and the grasp
 is executed as in open loop: straight approach with r = 0, close, lift.
 The grasp followed is the best one the arm can reach clear of the table and
-the tray (:mod:`cpn_eval.reach`); a plan with none counts as one without grasps.
+the tray with no joint at its limit, in the jaw order that passed
+(:mod:`cpn_eval.reach`); a plan with none counts as one without grasps.
 
 The wrist camera sits at ``eval.camera_offset`` in the hand frame with its
 optical axis along the approach (a RealSense on the hand in the paper);
@@ -91,11 +92,11 @@ class _Loop:
         self.ms["detect"] += self.result.timings_ms["total"]
         self.plans += 1
         t = time.perf_counter()
-        index, unreachable = first_reachable(self.arm, self.world, self.result.grasps, self.e)
+        index, taken, unreachable = first_reachable(self.arm, self.world, self.result.grasps, self.e)
         self.ms["reach"] += 1e3 * (time.perf_counter() - t)
         self.unreachable += len(unreachable)
         if index is not None:
-            self.best = self.result.grasps[index]
+            self.best = taken
         else:
             self.empty_plans += 1
 
@@ -135,6 +136,7 @@ def closed_loop_attempt(job, world, arm, detector, rng) -> tuple:
         reason = motion.period_step(target) or motion.contact_reason(objects_allowed=False)
         if reason is not None:
             detail = motion.failure_detail(reason)
+            detail = f"observe: {detail}" if detail else detail
             return loop.best, Outcome(False, reason, detail=detail), loop.result, loop.timing()
         if loop.best is not None and np.linalg.norm(target[:3, 3] - arm.tcp_pose()[:3, 3]) < 0.01:
             break  # at the pre-grasp position while still above min_height (a tall object)

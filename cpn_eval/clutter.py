@@ -130,13 +130,13 @@ def _attempt_arm_open_loop(job: EvalJob, world, arm, home, detector, rng) -> tup
     result = detect(detector, Volume.from_tsdf(fusion), world)
     arm.set_q(home)
     t = time.perf_counter()
-    index, unreachable = first_reachable(arm, world, result.grasps, cfg.eval)
+    index, taken, unreachable = first_reachable(arm, world, result.grasps, cfg.eval)
     timing = {"observe": observe, "detect": result.timings_ms["total"], "reach": 1e3 * (time.perf_counter() - t),
               "unreachable": len(unreachable)}
     if index is None:
         return None, None, result, timing
-    outcome = grasp_with_arm(ArmMotion(world, arm, cfg), result.grasps[index], cfg)
-    return result.grasps[index], outcome, result, timing
+    outcome = grasp_with_arm(ArmMotion(world, arm, cfg), taken, cfg)
+    return taken, outcome, result, timing
 
 
 def arm_base(cfg) -> np.ndarray:

@@ -28,6 +28,7 @@ program can wrap it:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -94,6 +95,16 @@ class Grasp:
             return np.asarray(self.contacts, dtype=np.float64)
         y = quat_to_matrix(self.quaternion)[:, 1]
         return np.stack([self.position - 0.5 * self.width * y, self.position + 0.5 * self.width * y])
+
+    def turned(self) -> "Grasp":
+        """The same grasp turned by pi about its approach: the fingers swap, so p1 and p2 swap too.
+
+        A parallel-jaw grasp has these two jaw orders; an arm takes whichever
+        its wrist can reach (:mod:`cpn_eval.reach`).
+        """
+        R = quat_to_matrix(self.quaternion) @ np.diag([-1.0, -1.0, 1.0])
+        contacts = None if self.contacts is None else np.asarray(self.contacts)[::-1].copy()
+        return dataclasses.replace(self, quaternion=matrix_to_quat(R), contacts=contacts)
 
     def to_dict(self) -> dict:
         """The grasps-JSON entry of DESIGN.md section 4."""

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cpn_data.geometry import make_transform
-from cpn_eval.controller import dls_velocity, flip_closer, limit_twist, nullspace_velocity, pose_error, reached
+from cpn_eval.controller import dls_velocity, limit_twist, nullspace_velocity, pose_error, reached
 from cpn_eval.panda import FloatingHand, PandaArm
 
 HAND_SPEED = 0.1  # m/s of the floating hand's straight moves (VGN)
@@ -215,32 +215,37 @@ class ArmMotion:
 
 
 def grasp_with_arm(motion: ArmMotion, grasp, cfg, to_pregrasp: bool = True) -> Outcome:
-    """Pre-grasp (when ``to_pregrasp``), straight approach, close, lift; removes the held object on success."""
+    """Pre-grasp (when ``to_pregrasp``), straight approach, close, lift; removes the held object on success.
+
+    The hand follows ``grasp.pose`` in the jaw order given: the caller picks it
+    (:func:`cpn_eval.reach.first_reachable`, or :func:`cpn_eval.reach.nearer_order`).
+    """
     e, world, arm = cfg.eval, motion.world, motion.arm
     t0 = time.perf_counter()
-    T_grasp = flip_closer(grasp.pose, arm.tcp_pose()[:3, :3])
+    T_grasp = grasp.pose
 
-    def done(ok, reason, held=None, opening=0.0):
+    def done(ok, reason, held=None, opening=0.0, phase=""):
         detail = motion.failure_detail(reason)
+        detail = f"{phase}: {detail}" if phase and detail else detail
         return Outcome(ok, reason, held, opening, {"execute": 1e3 * (time.perf_counter() - t0)}, detail)
 
     arm.fingers.command(opening_for(grasp, cfg))
     if to_pregrasp:
         reason = motion.move_to(pregrasp_pose(T_grasp, e.pregrasp_distance))
         if reason is not None:
-            return done(False, reason)
+            return done(False, reason, phase="pre-grasp")
     reason = motion.line_to(T_grasp, HAND_SPEED, objects_allowed=True)
     if reason == "timeout":  # blocked by an object on the way in: close where the hand is (VGN)
         reason = None
     if reason is not None:
-        return done(False, reason)
+        return done(False, reason, phase="grasp")
     _close(world, arm.fingers, cfg)
     touched = _held_object(world, sorted(arm.touching()[2]))
     z0 = touched.centre_of_mass()[2] if touched is not None else 0.0
     reason = motion.line_to(retreat_pose(T_grasp, e.lift_height, e.side_angle), HAND_SPEED, objects_allowed=True,
                             check_contacts=False)
     if reason == "joint_limit":
-        return done(False, reason)
+        return done(False, reason, phase="lift")
     motion.hold(0.2)
     opening = arm.fingers.opening()
     held = _held_object(world, sorted(arm.touching()[2]))

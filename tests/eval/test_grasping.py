@@ -109,6 +109,26 @@ def test_arm_grasps_beside_and_into_the_table_fail(cube_set, tmp_path):
     assert len(world.bodies) == 1
 
 
+def test_the_arm_follows_the_jaw_order_the_look_ahead_picks(cube_set, tmp_path):
+    """The wrist 0.17 rad from its limit and a grasp half a radian further round: the nearer jaw order
+    stops at joint 7's limit; the order :func:`first_reachable` gives turns the other way and lifts the cube."""
+    from cpn_eval.reach import first_reachable
+    from tests.eval.test_reach import wrist_near_its_limit
+
+    cfg = _cfg("arm")
+    world, cube = _world(cfg, cube_set, tmp_path)
+    arm, home = clutter.add_arm(world, cfg)
+    q, R = wrist_near_its_limit(arm, home, 0.5)
+    g = Grasp(cube.centre_of_mass(), matrix_to_quat(R), CUBE, 1.0)
+    outcome = grasping.grasp_with_arm(grasping.ArmMotion(world, arm, cfg), g, cfg)
+    assert outcome.reason == "joint_limit" and outcome.detail == "pre-grasp: joints [7]"
+    arm.set_q(q)
+    index, taken, reasons = first_reachable(arm, world, [g], cfg.eval)
+    assert (index, reasons) == (0, []) and not np.allclose(taken.quaternion, g.quaternion)
+    outcome = grasping.grasp_with_arm(grasping.ArmMotion(world, arm, cfg), taken, cfg)
+    assert outcome.reason == "success" and not world.bodies
+
+
 def test_pregrasp_and_retreat_poses():
     T = make_transform(np.diag([1.0, -1.0, -1.0]), [0.1, 0.2, 0.05])  # approach straight down
     assert np.allclose(grasping.pregrasp_pose(T, 0.05)[:3, 3], [0.1, 0.2, 0.1])
@@ -136,5 +156,5 @@ def test_arm_open_loop_grasps_and_lifts_the_cube(cube_set, tmp_path):
                                                                     np.random.default_rng(0))
     assert grasp is not None and abs(grasp.width - CUBE) < 0.006
     assert outcome.reason == "success" and outcome.held == cube.name
-    assert grasp is result.grasps[timing["unreachable"]]  # the first grasp the look ahead passed
+    assert np.allclose(grasp.position, result.grasps[timing["unreachable"]].position)  # the first the look ahead passed
     assert not world.bodies

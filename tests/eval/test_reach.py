@@ -11,7 +11,7 @@ from cpn_data.objects import resolve_objects
 from cpn_eval import clutter, clutter_scene
 from cpn_eval.detector import Grasp
 from cpn_eval.panda import ARM_JOINTS
-from cpn_eval.reach import first_reachable, reach_check
+from cpn_eval.reach import _path_check, arm_grasp, first_reachable, nearer_order, reach_check
 from tests.meshes import box, write_obj
 
 CUBE = 0.04
@@ -74,8 +74,48 @@ def test_first_reachable_skips_what_the_arm_cannot_take(cell):
     cfg, world, arm, c = cell
     far = _grasp([0, 0, -1], [c[0] + 0.6, c[1], 0.02], [1, 0, 0])
     top = _grasp([0, 0, -1], c, [1, 0, 0])
-    assert first_reachable(arm, world, [far, far, top], cfg.eval) == (2, ["pre-grasp out of reach"] * 2)
+    index, taken, reasons = first_reachable(arm, world, [far, far, top], cfg.eval)
+    assert (index, reasons) == (2, ["pre-grasp out of reach"] * 2) and np.allclose(taken.position, top.position)
     assert first_reachable(arm, world, [far, top], dataclasses.replace(cfg.eval, reach_candidates=1)) == \
-        (None, ["pre-grasp out of reach"])
-    assert first_reachable(arm, world, [far, top], dataclasses.replace(cfg.eval, reach_check=False)) == (0, [])
-    assert first_reachable(arm, world, [], cfg.eval) == (None, [])
+        (None, None, ["pre-grasp out of reach"])
+    index, taken, reasons = first_reachable(arm, world, [far, top], dataclasses.replace(cfg.eval, reach_check=False))
+    assert (index, reasons) == (0, []) and np.allclose(taken.position, far.position)
+    assert first_reachable(arm, world, [], cfg.eval) == (None, None, [])
+
+
+def wrist_near_its_limit(arm, home, turn: float):
+    """Joints of the home pose with joint 7 at 2.8 rad (0.17 below its limit) and a top-down hand
+    orientation turned ``turn`` rad further about the approach from there: (q (7,), R (3, 3))."""
+    q = home.copy()
+    q[6] = 2.8
+    arm.set_q(q)
+    R = arm.tcp_pose()[:3, :3] @ np.array([[np.cos(turn), -np.sin(turn), 0.0], [np.sin(turn), np.cos(turn), 0.0],
+                                            [0.0, 0.0, 1.0]])
+    return q, R
+
+
+def test_a_wrist_at_its_limit_takes_the_other_jaw_order(cell):
+    cfg, world, arm, c = cell
+    home = arm.q()
+    try:
+        q, R = wrist_near_its_limit(arm, home, 0.5)
+        g = Grasp(np.asarray(c, dtype=float), matrix_to_quat(R), CUBE, 1.0, contacts=np.array([c - [0, 0.02, 0],
+                                                                                               c + [0, 0.02, 0]]))
+        assert nearer_order(g, arm.tcp_pose()[:3, :3]) is g  # a half-radian turn is the nearer of the two
+        before = _joint_states(arm)
+        # the nearer order needs joint 7 at 2.8 + about 0.5 rad, past its limit of 2.967
+        assert _path_check(arm, world, g.pose, cfg.eval) == "pre-grasp: joint 7 at its limit"
+        arm.set_q(q)
+        taken, why = arm_grasp(arm, world, g, cfg.eval)
+        assert why is None and _joint_states(arm) == before
+        T, T_taken = g.pose, taken.pose
+        assert np.allclose(T_taken[:3, 2], T[:3, 2]) and np.allclose(T_taken[:3, :2], -T[:3, :2])  # turned by pi
+        assert np.allclose(taken.contacts, g.contacts[::-1]) and np.allclose(taken.position, g.position)
+        # a small turn stays within the limit and keeps the nearer order
+        arm.set_q(home)
+        _, R = wrist_near_its_limit(arm, home, 0.1)
+        g = Grasp(np.asarray(c, dtype=float), matrix_to_quat(R), CUBE, 1.0)
+        taken, why = arm_grasp(arm, world, g, cfg.eval)
+        assert taken is g and why is None
+    finally:
+        arm.set_q(home)

@@ -9,6 +9,9 @@ DEMO   := out/demo
 # (several GB with its nvidia-* wheels); TORCH_INDEX=https://download.pytorch.org/whl/cpu gives the CPU build.
 TORCH  := torch==2.13.0
 TORCH_INDEX ?=
+# CONSTRAINTS=constraints.txt: the exact versions of the README's latest figures (after `make clean`)
+CONSTRAINTS ?=
+PINS   := $(if $(CONSTRAINTS),-c $(CONSTRAINTS))
 
 .PHONY: install demo test bench clean
 
@@ -17,8 +20,8 @@ install: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
-	$(PIP) install --quiet $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) $(TORCH)
-	$(PIP) install --quiet -e '.[test]'
+	$(PIP) install --quiet $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX)) $(PINS) $(TORCH)
+	$(PIP) install --quiet $(PINS) -e '.[test]'
 	touch $@
 
 # The whole chain on the built-in primitives, sized for a 2-core CPU (a few minutes):

@@ -80,3 +80,24 @@ def test_installed_commands_run_outside_the_checkout(installed, tmp_path):
     assert res.returncode == 0, res.stderr
     grasps = json.loads((tmp_path / "g.json").read_text())
     assert grasps["checkpoint"].startswith(str(installed[0])) and grasps["grasps"]
+
+
+def test_the_constraints_pin_every_dependency_exactly():
+    """constraints.txt (``make install CONSTRAINTS=constraints.txt``) names one exact version of each
+    dependency in pyproject.toml, torch the Makefile's."""
+    import re
+
+    from cpn_data.config import tomllib  # tomli before Python 3.11
+
+    project = tomllib.loads((PROJECT_ROOT / "pyproject.toml").read_text())["project"]
+    wanted = project["dependencies"] + project["optional-dependencies"]["test"]
+    names = {re.split(r"[<>=;!~ \[]", d, maxsplit=1)[0].lower() for d in wanted if "python_version < '3.11'" not in d}
+    pins = {}
+    for line in (PROJECT_ROOT / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, sep, version = line.partition("==")
+            assert sep and re.fullmatch(r"[0-9][0-9a-z.+]*", version), line
+            pins[name.lower()] = version
+    assert set(pins) == names
+    torch = re.search(r"^TORCH\s*:=\s*torch==(\S+)", (PROJECT_ROOT / "Makefile").read_text(), re.M).group(1)
+    assert pins["torch"] == torch

@@ -116,16 +116,15 @@ def arm_grasp(arm: PandaArm, world, grasp, ecfg) -> tuple:
     states = pybullet.getJointStates(arm.uid, ARM_JOINTS, physicsClientId=arm.client)
     near = nearer_order(grasp, arm.tcp_pose()[:3, :3])
     first_why = None
-    try:
-        for g in (near, near.turned()):
+    for g in (near, near.turned()):
+        try:
             why = _path_check(arm, world, g.pose, ecfg)
-            if why is None:
-                return g, None
-            first_why = first_why or why
-            _restore(arm, states)
-        return None, first_why
-    finally:
-        _restore(arm, states)
+        finally:
+            _restore(arm, states)  # each order starts from the current joints, and the arm ends there
+        if why is None:
+            return g, None
+        first_why = first_why or why
+    return None, first_why
 
 
 def reach_check(arm: PandaArm, world, grasp, ecfg) -> str | None:

@@ -40,15 +40,16 @@ def test_hand_fit_checkpoint_reads_the_hand_fit_and_learnt():
 
 
 # the default model fine-tuned with the hand-fit input as well (README: "Pair normals and the hand fit
-# together"): not the default, since each detection takes longer and the pair 8 mm up scores 0.76 in one
-# of the grid's symmetries
+# together"): not the default, since it trails antipodal by 0.6 GSR on the arm's noisy piles, each detection
+# takes longer, and the pair 8 mm up scores 0.76 in one of the grid's symmetries
 NORMALS_HAND_FIT_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_normals_hand_fit.pt")
 
 
-def test_normals_hand_fit_checkpoint_reads_both_inputs_and_beats_the_default():
+def test_normals_hand_fit_checkpoint_reads_both_inputs_and_learnt():
     model, meta = load_model(NORMALS_HAND_FIT_CHECKPOINT)
     assert meta["model_config"] == dataclasses.replace(load_config().model, hand_fit=8)
-    # validation AP on the held-out scenes of the same split, made with the same commands: 0.755 (the default: 0.732)
+    # validation AP 0.755 on the held-out scenes of the default's split, made again with the same commands
+    # (the default scored 0.732 on the earlier making of those scenes)
     assert meta["metrics"]["val_ap"] > 0.75 and meta["metrics"]["val_balanced_ap"] > 0.97
     s = _cube_scores(NORMALS_HAND_FIT_CHECKPOINT, symmetries=True)
     assert max(s["diagonal"]) < 0.1 and max(s["top_to_side"]) < 0.1 and max(s["across_x_low"]) < 0.1

@@ -187,7 +187,7 @@ class ModelConfig:
     symmetric: bool = True  # score(p1, p2) == score(p2, p1): the pair MLP is averaged over both contact orders
     pair_geometry: bool = False  # the MLP also reads the pair's vector p2 - p1 and its length (grasp axis and width)
     pair_normals: bool = True  # the MLP also reads the angles of the TSDF normals at the contacts with the contact line
-    hand_fit: int = 0  # > 0: the MLP also reads along how many of this many approaches the hand fits (cpn_train.hand_fit)
+    hand_fit: int = 8  # > 0: the MLP also reads along how many of this many approaches the hand fits (cpn_train.hand_fit)
     antialias: bool = False  # blur each stride-2 block's input (cpn_train.model.Blur3D): scores that do not depend on
     # where an object lies on the strides' lattice
 

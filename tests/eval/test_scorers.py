@@ -49,7 +49,7 @@ def test_cpn_scorer_is_the_sigmoid_of_the_network(tmp_path):
     from cpn_train.model import CPN
 
     torch.manual_seed(0)
-    model = CPN(ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16,), groups=2)).eval()
+    model = CPN(ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16,), groups=2, hand_fit=0)).eval()
     save_checkpoint(tmp_path / "c.pt", model, TsdfConfig(), epoch=1, metrics={})
     tsdf = torch.rand(16, 12, 10) * 2 - 1
     u1 = torch.rand(30, 3) * torch.tensor([15.0, 11, 9])
@@ -102,7 +102,7 @@ def test_cpn_scorer_averages_over_the_configured_symmetries(tmp_path):
     from cpn_train.symmetry import augment
 
     torch.manual_seed(0)
-    model = CPN(ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16,), groups=2)).eval()
+    model = CPN(ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16,), groups=2, hand_fit=0)).eval()
     save_checkpoint(tmp_path / "c.pt", model, TsdfConfig(), epoch=1, metrics={})
     tsdf = torch.rand(16, 16, 10) * 2 - 1
     u = torch.rand(30, 2, 3) * torch.tensor([15.0, 15, 9])

@@ -21,39 +21,23 @@ def test_shipped_checkpoint_matches_default_profile():
     assert meta["tsdf_config"].voxel_size == cfg.tsdf.voxel_size
     assert meta["tsdf_config"].truncation == cfg.tsdf.truncation
     # validation over every labelled pair of its held-out scenes: AP at the data's own class balance
-    # (6.2 % positive, the hard mismatched negatives among the rest; chance is 0.06) and on a balanced
-    # resample: 0.732 and 0.970 (the default before the pair normals: 0.675 and 0.962). On the test pairs
-    # of the older labels, without hard negatives, it scores 0.768 (README)
-    assert meta["metrics"]["val_ap"] > 0.70 and meta["metrics"]["val_balanced_ap"] > 0.96
+    # (6.1 % positive, the hard mismatched negatives among the rest; chance is 0.06) and on a balanced
+    # resample: 0.755 and 0.976 (the default before the hand fit, on an earlier making of the same scenes:
+    # 0.732 and 0.970; before the pair normals 0.675 and 0.962). On the 80 held-out test scenes it scores
+    # 0.747, the default before it 0.726 (README, "Pair normals and the hand fit together")
+    assert meta["metrics"]["val_ap"] > 0.75 and meta["metrics"]["val_balanced_ap"] > 0.97
 
 
-# the model with the hand-fit input (README: "Hand fit, measured"): not the default yet
+# the model with the hand-fit input and without the pair normals (README: "Hand fit, measured")
 HAND_FIT_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_hand_fit.pt")
 
 
 def test_hand_fit_checkpoint_reads_the_hand_fit_and_learnt():
     model, meta = load_model(HAND_FIT_CHECKPOINT)
-    assert meta["model_config"] == dataclasses.replace(load_config().model, hand_fit=8, pair_normals=False)
+    assert meta["model_config"] == dataclasses.replace(load_config().model, pair_normals=False)
     # its validation scenes carry the labels from before the depth rule, where the default of that time
     # (git 45bcba6) scored 0.724
     assert meta["metrics"]["val_ap"] > 0.75
-
-
-# the default model fine-tuned with the hand-fit input as well (README: "Pair normals and the hand fit
-# together"): not the default, since it trails antipodal by 0.6 GSR on the arm's noisy piles, each detection
-# takes longer, and the pair 8 mm up scores 0.76 in one of the grid's symmetries
-NORMALS_HAND_FIT_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_normals_hand_fit.pt")
-
-
-def test_normals_hand_fit_checkpoint_reads_both_inputs_and_learnt():
-    model, meta = load_model(NORMALS_HAND_FIT_CHECKPOINT)
-    assert meta["model_config"] == dataclasses.replace(load_config().model, hand_fit=8)
-    # validation AP 0.755 on the held-out scenes of the default's split, made again with the same commands
-    # (the default scored 0.732 on the earlier making of those scenes)
-    assert meta["metrics"]["val_ap"] > 0.75 and meta["metrics"]["val_balanced_ap"] > 0.97
-    s = _cube_scores(NORMALS_HAND_FIT_CHECKPOINT, symmetries=True)
-    assert max(s["diagonal"]) < 0.1 and max(s["top_to_side"]) < 0.1 and max(s["across_x_low"]) < 0.1
-    assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.85 and min(s["across_x_8mm"]) > 0.7
 
 
 # the default profile fine-tuned on scenes with the current labels (README: "Retrained on the current
@@ -64,7 +48,7 @@ CURRENT_LABELS_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_current_labels.pt"
 
 def test_current_labels_checkpoint_matches_default_profile_and_learnt_the_grasp_depth():
     model, meta = load_model(CURRENT_LABELS_CHECKPOINT)
-    assert meta["model_config"] == dataclasses.replace(load_config().model, pair_normals=False)
+    assert meta["model_config"] == dataclasses.replace(load_config().model, pair_normals=False, hand_fit=0)
     # its validation scenes carry the depth rule and the table rule (6.6 % positive)
     assert meta["metrics"]["val_ap"] > 0.72 and meta["metrics"]["val_balanced_ap"] > 0.96
     s = _cube_scores(CURRENT_LABELS_CHECKPOINT)
@@ -108,11 +92,12 @@ def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
 
 
 def test_default_checkpoint_learnt_the_cone_and_the_grasp_depth_in_every_orientation():
-    """Trained with hard mismatched negatives, two symmetry views per volume and the pair normals (README,
-    "Hard mismatched negatives" and "The shipped model with pair normals"): under the 8 turns and mirrors
-    the pair 34 deg off the normals scored 0.00-0.01 (the default before the hard negatives: up to 0.72),
-    the pairs across 0.95-0.97, the pair 8 mm up 0.87 (the default before the pair normals: 0.70-0.71)."""
+    """Trained with hard mismatched negatives, the pair normals and the hand fit (README, "Hard mismatched
+    negatives", "The shipped model with pair normals" and "Pair normals and the hand fit together"): under
+    the 8 turns and mirrors the pair 34 deg off the normals and the low pair scored at most 0.005 (the
+    default before the hard negatives: up to 0.72), the pairs across 0.90-0.96, the pair 8 mm up 0.76-0.85
+    (the default before the hand fit 0.87, before the pair normals 0.70-0.71)."""
     s = _cube_scores(DEFAULT_CHECKPOINT, symmetries=True)
     assert max(s["diagonal"]) < 0.1 and max(s["top_to_side"]) < 0.1 and max(s["across_x_low"]) < 0.1
-    assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.9
-    assert min(s["across_x_8mm"]) > 0.8
+    assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.85
+    assert min(s["across_x_8mm"]) > 0.7

@@ -100,7 +100,7 @@ def test_every_level_reads_a_linear_field_exactly_where_the_contact_is():
     # identity activation) every decoder level holds the input's linear field, so the feature read at
     # u must be f(u) at every level; a wrong level coordinate (e.g. (u + 0.5) / s - 0.5) shifts it
     cfg = ModelConfig(encoder=(2, 2, 2), decoder=(2, 2, 2), feature_levels=3, mlp=(4,), groups=0, slope=1.0,
-                      pair_normals=False)  # encode returns the feature levels only
+                      pair_normals=False, hand_fit=0)  # encode returns the feature levels only
     model = _pass_through(CPN(cfg))
     shape = (32, 24, 16)
     a, b = torch.tensor([0.3, -0.2, 0.5]), 1.0
@@ -134,7 +134,7 @@ def test_blur_keeps_a_linear_field_and_its_alignment():
     assert out[0, 0].abs().max() == 0 and abs(out[0, 1].sum().item() - 1.0) < 1e-6  # per channel, sum kept
     assert abs(out[0, 1, 2, 2, 2].item() - 0.5 ** 3) < 1e-6 and abs(out[0, 1, 1, 2, 2].item() - 0.5 ** 2 * 0.25) < 1e-6
     cfg = ModelConfig(encoder=(2, 2, 2), decoder=(2, 2, 2), feature_levels=3, mlp=(4,), groups=0, slope=1.0,
-                      antialias=True, pair_normals=False)
+                      antialias=True, pair_normals=False, hand_fit=0)
     model = _pass_through(CPN(cfg))
     shape = (64, 48, 40)  # the borders, where replicating differs from the field, reach a coarse voxel inwards
     grid = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float32) for n in shape], indexing="ij"), -1)
@@ -149,7 +149,7 @@ def test_antialiased_scores_move_less_when_the_scene_moves_by_whole_voxels():
     its pairs by 1-8 voxels changes the plain network's logits by about 0.7-1.2 of their spread over the
     pairs, the anti-aliased one's by 0.1-0.3 (measured at initialisation, default profile)."""
     torch.manual_seed(0)
-    cfg = load_config(DEFAULT_CONFIG).model
+    cfg = dataclasses.replace(load_config(DEFAULT_CONFIG).model, hand_fit=0)  # the network alone
     plain = CPN(cfg).eval()
     blurred = CPN(dataclasses.replace(cfg, antialias=True)).eval()
     blurred.load_state_dict(plain.state_dict())
@@ -183,7 +183,7 @@ def test_forward_shapes_batch_independence_and_symmetry():
 
 
 def test_stem_and_extra_blocks():
-    cfg = ModelConfig(stem=4, encoder=(4, 8), blocks=1, decoder=(8, 4), feature_levels=2, mlp=(8,), groups=2)
+    cfg = ModelConfig(stem=4, encoder=(4, 8), blocks=1, decoder=(8, 4), feature_levels=2, mlp=(8,), groups=2, hand_fit=0)
     model = CPN(cfg)
     assert model.strides == [2, 1] and cfg.feature_dim == 12
     assert len(model.encoder.levels[0]) == 2  # stride-2 block + one stride-1 block

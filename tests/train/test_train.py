@@ -172,9 +172,9 @@ def test_resume_refuses_a_model_checkpoint_and_init_fine_tunes_it(scenes, tiny_t
     for line, key, value, columns in (("pair_geometry = true", "pair_geometry", True, 4), ("hand_fit = 4", "hand_fit", 4, 3),
                                          ("pair_normals = true", "pair_normals", True, 3)):
         toml = tmp_path / f"{key}.toml"
-        text = tiny_toml.read_text()  # the tiny profile sets pair_normals = false
-        toml.write_text(text.replace("pair_normals = false", line) if key == "pair_normals"
-                        else text.replace("[model]", f"[model]\n{line}"))
+        text = tiny_toml.read_text()  # the tiny profile sets pair_normals = false and hand_fit = 0
+        off = {"pair_normals": "pair_normals = false", "hand_fit": "hand_fit = 0"}
+        toml.write_text(text.replace(off[key], line) if key in off else text.replace("[model]", f"[model]\n{line}"))
         args = [str(toml) if a == str(tiny_toml) else a for a in base]
         res = runner.invoke(app, ["train", "--run", str(tmp_path / key), "--init", str(plain), *args])
         assert res.exit_code == 0, res.output

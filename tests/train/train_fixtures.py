@@ -89,8 +89,9 @@ def write_scenes(out: Path, count: int = 4, seed: int = 0, **kwargs) -> list[Pat
     return paths
 
 
-# a plain model, without the default profile's pair normals: the tests that need an extra input add it
-TINY_MODEL = ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16, 16), groups=2, pair_normals=False)
+# a plain model, without the default profile's pair normals and hand fit: the tests that need an extra input add it
+TINY_MODEL = ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16, 16), groups=2, pair_normals=False,
+                         hand_fit=0)
 TINY_TRAIN = TrainConfig(epochs=2, batch_size=2, lr=5e-3, pairs_per_volume=32, val_fraction=0.25, seed=0)
 
 
@@ -107,6 +108,7 @@ TINY_TOML = textwrap.dedent("""
     mlp = [16, 16]
     groups = 2
     pair_normals = false
+    hand_fit = 0
 
     [train]
     epochs = 2

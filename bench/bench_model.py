@@ -12,7 +12,10 @@ samples/s: forward, backward and Adam step on a batch of ``train.batch_size``
 volumes (the default profile on the CPU, with its one-thread CPU ms per
 sample; both profiles on CUDA). When
 torch.cuda.is_available(), the same forward on the GPU in float32 and under
-bfloat16 autocast (the training's mixed precision).
+bfloat16 autocast (the training's mixed precision). A profile with
+``model.hand_fit`` gets random hand-fit numbers as the network's third
+input; ``hand_fit_ms`` times computing them (:class:`cpn_train.hand_fit.HandFit`)
+for the forward's pairs on the random TSDF, on the CPU.
 """
 from __future__ import annotations
 
@@ -31,17 +34,22 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpn_data.config import PROJECT_ROOT, load_config  # noqa: E402
-from cpn_train.model import CPN  # noqa: E402
+from cpn_data.grid import Grid  # noqa: E402
+from cpn_train.hand_fit import HandFit  # noqa: E402
+from cpn_train.model import CPN, HAND_FIT_FEATURES  # noqa: E402
 
 
-def _inputs(cfg, batch: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _inputs(cfg, batch: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """(B, 1, nx, ny, nz) TSDF in [-1, 1], (B, P, 2, 3) voxel pairs, (B, P, 3) hand-fit shares or None
+    (a profile without ``model.hand_fit``), (B, P) labels; all random."""
     g = torch.Generator().manual_seed(0)
     shape = cfg.tsdf.shape
     P = cfg.train.pairs_per_volume
     tsdf = torch.rand(batch, 1, *shape, generator=g) * 2 - 1  # (B, 1, nx, ny, nz)
     pairs = torch.rand(batch, P, 2, 3, generator=g) * (torch.tensor(shape, dtype=torch.float32) - 1)  # (B, P, 2, 3)
+    fit = torch.rand(batch, P, HAND_FIT_FEATURES, generator=g).to(device) if cfg.model.hand_fit else None
     labels = (torch.rand(batch, P, generator=g) < 0.5).float()
-    return tsdf.to(device), pairs.to(device), labels.to(device)
+    return tsdf.to(device), pairs.to(device), fit, labels.to(device)
 
 
 def _times(fn, repeats: int, warmup: int, clock=time.perf_counter, sync=lambda: None) -> list[float]:
@@ -59,18 +67,23 @@ def _times(fn, repeats: int, warmup: int, clock=time.perf_counter, sync=lambda: 
 
 def forward_cpu(cfg, repeats: int) -> dict:
     model = CPN(cfg.model).eval()
-    tsdf, pairs, _ = _inputs(cfg, 1, "cpu")
+    tsdf, pairs, fit, _ = _inputs(cfg, 1, "cpu")
     threads = torch.get_num_threads()
     out = {"threads": threads}
     with torch.inference_mode():
-        wall = _times(lambda: model(tsdf, pairs), repeats, 1)
+        wall = _times(lambda: model(tsdf, pairs, fit), repeats, 1)
         out |= {"forward_ms_median": round(statistics.median(wall), 1), "forward_ms_min": round(min(wall), 1)}
         torch.set_num_threads(1)
         try:
-            wall1 = _times(lambda: model(tsdf, pairs), repeats, 1)
-            cpu1 = _times(lambda: model(tsdf, pairs), max(3, repeats // 2), 0, clock=time.process_time)
+            wall1 = _times(lambda: model(tsdf, pairs, fit), repeats, 1)
+            cpu1 = _times(lambda: model(tsdf, pairs, fit), max(3, repeats // 2), 0, clock=time.process_time)
         finally:
             torch.set_num_threads(threads)
+        if cfg.model.hand_fit:
+            hand_fit = HandFit(cfg.model.hand_fit, cfg)
+            grid = Grid.from_config(cfg.tsdf)
+            t = _times(lambda: hand_fit(tsdf[0, 0], grid, pairs[0]), repeats, 1)
+            out["hand_fit_ms_median"] = round(statistics.median(t), 1)
     return out | {"forward_ms_median_1thread": round(statistics.median(wall1), 1),
                   "forward_ms_min_1thread": round(min(wall1), 1),
                   "forward_cpu_ms_1thread": round(statistics.median(cpu1), 1)}
@@ -78,13 +91,13 @@ def forward_cpu(cfg, repeats: int) -> dict:
 
 def forward_cuda(cfg, repeats: int) -> dict:
     model = CPN(cfg.model).cuda().eval()
-    tsdf, pairs, _ = _inputs(cfg, 1, "cuda")
+    tsdf, pairs, fit, _ = _inputs(cfg, 1, "cuda")
     out = {}
     with torch.inference_mode():
         for name, dtype in (("float32", None), ("bfloat16_autocast", torch.bfloat16)):
             def fwd():
                 with torch.autocast("cuda", dtype=dtype, enabled=dtype is not None):
-                    model(tsdf, pairs)
+                    model(tsdf, pairs, fit)
             t = _times(fwd, repeats, 5, sync=torch.cuda.synchronize)
             out[f"forward_ms_median_{name}"] = round(statistics.median(t), 2)
             out[f"forward_ms_min_{name}"] = round(min(t), 2)
@@ -96,13 +109,13 @@ def train_rate(cfg, device: str, steps: int) -> dict:
     model = CPN(cfg.model).to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     B = cfg.train.batch_size
-    tsdf, pairs, labels = _inputs(cfg, B, device)
+    tsdf, pairs, fit, labels = _inputs(cfg, B, device)
     amp = torch.bfloat16 if device == "cuda" else None
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
 
     def step():
         with torch.autocast(device, dtype=amp, enabled=amp is not None):
-            logits = model(tsdf, pairs)
+            logits = model(tsdf, pairs, fit)
         loss = F.binary_cross_entropy_with_logits(logits.float(), labels)
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -14,7 +14,7 @@ sample; both profiles on CUDA). When
 torch.cuda.is_available(), the same forward on the GPU in float32 and under
 bfloat16 autocast (the training's mixed precision). A profile with
 ``model.hand_fit`` gets random hand-fit numbers as the network's third
-input; ``hand_fit_ms`` times computing them (:class:`cpn_train.hand_fit.HandFit`)
+input; ``hand_fit_ms_median`` times computing them (:class:`cpn_train.hand_fit.HandFit`)
 for the forward's pairs on the random TSDF, on the CPU.
 """
 from __future__ import annotations

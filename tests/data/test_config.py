@@ -7,7 +7,7 @@ from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, Config, load_config, o
 from cpn_data.errors import ConfigError
 
 
-@pytest.mark.parametrize("name", ["default.toml", "paper.toml"])
+@pytest.mark.parametrize("name", ["default.toml", "paper.toml", "wrist_views.toml", "stress.toml"])
 def test_profiles_load(name):
     cfg = load_config(PROJECT_ROOT / "configs" / name)
     assert cfg.tsdf.shape == (128, 128, 96)
@@ -19,6 +19,20 @@ def test_paper_profile_values():
     assert cfg.tsdf.truncation == 0.005 and cfg.scene.views == 20
     assert cfg.train.batch_size == 24 and cfg.train.epochs == 50 and cfg.train.lr == 5e-4
     assert cfg.detect.ray_steps == 50 and cfg.detect.approaches == 32
+
+
+def test_stress_profile_grips_procedural_objects_at_the_labels_friction():
+    """PyBullet multiplies the two bodies' frictions (tests/data/test_simulation.py): the pads' times the 1.0 that
+    every procedural-test URDF gives is the labels' friction cone."""
+    from cpn_data.objects import resolve_objects
+    from cpn_eval.clutter_scene import _urdf_friction
+    cfg, default = load_config(PROJECT_ROOT / "configs" / "stress.toml"), load_config(DEFAULT_CONFIG)
+    frictions = {_urdf_friction(spec.path) for spec in resolve_objects(cfg, "procedural-test")}
+    assert frictions == {1.0}
+    assert cfg.eval.finger_friction * 1.0 == pytest.approx(cfg.labels.friction) == 0.3
+    assert cfg.scene.density == 5 * default.scene.density and cfg.scene.min_mass == 0.1
+    assert cfg.eval.pile_scale == (1.3, 1.6) and cfg.eval.packed_scale == default.eval.packed_scale
+    assert cfg.detect == default.detect and cfg.model == default.model
 
 
 def test_unknown_key_names_file_and_key(tmp_path):

@@ -1,5 +1,6 @@
 """World/Body wrapper, tray, settling, packed placement and cached convex decompositions."""
 import numpy as np
+import pybullet
 import pytest
 import trimesh
 
@@ -80,6 +81,22 @@ def test_escape_and_explosion_are_detected(tmp_path):
         assert world.bodies == [stays]
         stays.set_velocity([0.0, 0.0, 50.0])
         assert world.settle(1.0, 0.01, 0.1, explode_speed=10.0).exploded
+
+
+@pytest.mark.parametrize("push, slides", [(0.25, False), (0.35, True)])
+def test_contact_friction_is_the_product_of_the_two_bodies(push, slides):
+    """PyBullet grips at friction a * b (configs/stress.toml relies on it: its pads' 0.3 on the procedural
+    objects' 1.0 give 0.3): a 1 kg box of friction 0.6 on a table of 0.5 (0.3 together), pushed sideways by
+    0.25 or 0.35 of its weight for 1 s; the smaller, the mean or the larger of the two would hold at 0.35."""
+    with World() as world:
+        world.add_table(friction=0.5)
+        box = world.add_box("box", make_transform(np.eye(3), [0, 0, 0.05]), [0.05] * 3, mass=1.0, friction=0.6)
+        for _ in range(240):
+            pybullet.applyExternalForce(box.uid, -1, [push * 9.81, 0, 0], [0, 0, 0.05], pybullet.WORLD_FRAME,
+                                        physicsClientId=world.client)
+            world.step()
+        moved = box.pose()[0, 3]
+    assert (moved > 0.05) if slides else (abs(moved) < 1e-3)
 
 
 def test_convex_object_is_its_hull_and_concave_one_is_split(tmp_path):

@@ -29,7 +29,8 @@ def test_stress_profile_grips_procedural_objects_at_the_labels_friction():
     cfg, default = load_config(PROJECT_ROOT / "configs" / "stress.toml"), load_config(DEFAULT_CONFIG)
     frictions = {_urdf_friction(spec.path) for spec in resolve_objects(cfg, "procedural-test")}
     assert frictions == {1.0}
-    assert cfg.eval.finger_friction * 1.0 == pytest.approx(cfg.labels.friction) == 0.3
+    assert cfg.eval.finger_friction * frictions.pop() == pytest.approx(cfg.labels.friction)
+    assert cfg.labels.friction == default.labels.friction == 0.3
     assert cfg.scene.density == 5 * default.scene.density and cfg.scene.min_mass == 0.1
     assert cfg.eval.pile_scale == (1.3, 1.6) and cfg.eval.packed_scale == default.eval.packed_scale
     assert cfg.detect == default.detect and cfg.model == default.model

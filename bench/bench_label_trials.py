@@ -18,10 +18,14 @@ each in a freshly rebuilt world, at the most top-down free approach (for
 ``colliding``: the most top-down approach that clears the table) and the
 grasp depth of the rule. A success is what that protocol counts as one: the
 hand stops at its first contact, closes, and lifts an object. Prints one JSON
-object: per kind, trials, successes, the success rate and the failure reasons.
+object: per kind, trials, successes, the success rate and the failure reasons;
+and the ``free`` trials by the pair's torque ratio (:func:`cpn_data.antipodal.torque_ratios`,
+the centre of mass's distance from the contact line over the width) and by width.
+Scenes made from labels with ``labels.torque_ratio = 0`` show what the torque
+test takes out; ``--config configs/stress.toml`` grasps under the harder physics.
 
 Usage: python bench/bench_label_trials.py --data OUT [--data OUT2 ...] --labels LABELS_DIR
-       [--scenes N] [--per-kind K] [--seed S]
+       [--scenes N] [--per-kind K] [--kinds free,pulled,colliding] [--seed S] [--config TOML]
 """
 from __future__ import annotations
 
@@ -36,6 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpn_data import gripper  # noqa: E402
+from cpn_data.antipodal import torque_ratios  # noqa: E402
 from cpn_data.config import load_config  # noqa: E402
 from cpn_data.errors import CpnError  # noqa: E402
 from cpn_data.geometry import matrix_to_quat, normalize  # noqa: E402
@@ -50,12 +55,26 @@ from cpn_eval.grasping import execute_hand  # noqa: E402
 from cpn_train.dataset import scene_files  # noqa: E402
 
 KINDS = ("free", "pulled", "colliding")
+TORQUE_BINS = (0.0, 1.0, 2.0, 3.0, 5.0, np.inf)  # torque ratio bins of the free trials
+WIDTH_BINS = (0.0, 0.01, 0.02, 0.03, 0.05, gripper.MAX_WIDTH)  # m
+
+
+def binned(values, successes, edges) -> list[dict]:
+    """Trials and success rate of the values (N,) in each bin [edges[i], edges[i+1])."""
+    values, successes = np.asarray(values, dtype=float), np.asarray(successes, dtype=bool)
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (values >= lo) & (values < hi)
+        out.append({"from": lo, "to": None if np.isinf(hi) else hi, "trials": int(m.sum()),
+                    "successes": int(successes[m].sum()),
+                    "success_rate": round(float(successes[m].mean()), 3) if m.any() else None})
+    return out
 
 
 def pair_kinds(cfg, sc, objects, grid, tray):
-    """Visible pairs labelled 1 on their object: world pairs (dict of (M, 3) p1, p2, e1, e2), kind (M,) index into
-    KINDS, the approach bits free with the rule (M, K), those clear of the table (M, K) and the rule's depths
-    (M, K) m."""
+    """Visible pairs labelled 1 on their object: world pairs (dict of (M, 3) p1, p2, e1, e2 and (M,) owner, the
+    object index), kind (M,) index into KINDS, the approach bits free with the rule (M, K), those clear of the
+    table (M, K) and the rule's depths (M, K) m."""
     cat, owner = scene_pairs(objects)
     visible = (surface_mask(sc.tsdf_clean, grid, cat["p1"], cfg.scene.surface_threshold)
                & surface_mask(sc.tsdf_clean, grid, cat["p2"], cfg.scene.surface_threshold))
@@ -72,7 +91,7 @@ def pair_kinds(cfg, sc, objects, grid, tray):
     centres, g = 0.5 * (p1 + p2), normalize(p2 - p1)
     depth = rule.depths(centres, g, e1, e2, openings, K)
     clear = ~table_collisions(centres, g, e1, e2, openings, K, depth=depth) & (approach_z(e1, e2, K) <= APPROACH_MAX_Z)
-    return dict(p1=p1, p2=p2, e1=e1, e2=e2), kind, pulled, clear, depth
+    return dict(p1=p1, p2=p2, e1=e1, e2=e2, owner=owner[idx]), kind, pulled, clear, depth
 
 
 def grasp_of(pairs, m, angles, depth) -> Grasp | None:
@@ -111,8 +130,12 @@ def main() -> None:
     ap.add_argument("--config", type=Path, default=None)
     ap.add_argument("--scenes", type=int, default=8, help="scenes used, spread evenly over the files")
     ap.add_argument("--per-kind", type=int, default=8, help="pairs of each kind grasped per scene")
+    ap.add_argument("--kinds", default=",".join(KINDS), help="the kinds grasped, comma-separated")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    kinds = args.kinds.split(",")
+    if not set(kinds) <= set(KINDS):
+        raise CpnError(f"--kinds: expected some of {','.join(KINDS)}, got '{args.kinds}'")
     cfg = load_config(args.config)
     tray = scene_tray(cfg)
     files = scene_files(args.data)
@@ -120,6 +143,7 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     reasons = {k: Counter() for k in KINDS}
     counts = {k: 0 for k in KINDS}
+    free_trials = []  # (torque ratio, width, success) of each free trial
     for path in files:
         sc = read_scene(path)
         grid = Grid(tuple(sc.origin), sc.shape, sc.voxel_size)
@@ -133,10 +157,20 @@ def main() -> None:
         for k, name in enumerate(KINDS):
             rows = np.flatnonzero(kind == k)
             counts[name] += len(rows)
+            if name not in kinds:
+                continue
             for m in rng.choice(rows, size=min(args.per_kind, len(rows)), replace=False):
                 grasp = grasp_of(pairs, m, pulled[m] if name != "colliding" else clear[m], depth)
-                reasons[name]["no approach clears the table" if grasp is None else
-                              trial(cfg, shapes, [o.T_world_obj for o in objects], tray, grasp)] += 1
+                reason = ("no approach clears the table" if grasp is None else
+                          trial(cfg, shapes, [o.T_world_obj for o in objects], tray, grasp))
+                reasons[name][reason] += 1
+                if name == "free" and grasp is not None:
+                    o = pairs["owner"][m]
+                    T = objects[o].T_world_obj
+                    com = T[:3, :3] @ shapes[o].centre_of_mass + T[:3, 3]
+                    p1, p2 = pairs["p1"][m:m + 1], pairs["p2"][m:m + 1]
+                    free_trials.append((float(torque_ratios(p1, p2, com)[0]), float(np.linalg.norm(p2 - p1)),
+                                        reason == "success"))
         print(f"{path.name}: " + ", ".join(f"{n} {dict(reasons[n])}" for n in KINDS), file=sys.stderr, flush=True)
     out = {"scenes": len(files), "per_kind": args.per_kind, "pairs_by_kind": counts}
     for name in KINDS:
@@ -144,6 +178,9 @@ def main() -> None:
         out[name] = {"trials": n, "successes": reasons[name]["success"],
                      "success_rate": round(reasons[name]["success"] / n, 3) if n else None,
                      "reasons": dict(reasons[name])}
+    ratio, width, ok = (np.array(c) for c in zip(*free_trials)) if free_trials else ([], [], [])
+    out["free_by_torque_ratio"] = binned(ratio, ok, TORQUE_BINS)
+    out["free_by_width"] = binned(width, ok, WIDTH_BINS)
     print(json.dumps(out, indent=1))
 
 

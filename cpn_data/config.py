@@ -64,11 +64,15 @@ class LabelsConfig:
     approach_angles: int = 64  # approach directions tested around each grasp vector, over 2*pi
     ray_length: float = 0.1  # opposite-contact search length (m); pairs wider than the gripper are negatives
     ray_offset: float = 1e-4  # rays start this far inside the surface (m)
+    # a pair is graspable only if the centre of mass lies within torque_ratio * width of its contact line
+    # (narrow pairs far from the centre of mass slip under the weight's torque; 0: no such test)
+    torque_ratio: float = 3.0
     png: bool = True  # write labels/<object>.png
 
     def __post_init__(self):
         _positive(self, "labels", "max_edge", "max_pairs", "friction", "approach_angles",
                   "ray_length", "ray_offset")
+        _nonnegative(self, "labels", "torque_ratio")
 
 
 @dataclass(frozen=True)

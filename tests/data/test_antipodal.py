@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from cpn_data.antipodal import antipodal_quality, free_approaches, label_pairs
+from cpn_data.antipodal import antipodal_quality, free_approaches, label_pairs, torque_ratios
 from cpn_data.config import GripperConfig, LabelsConfig
 from cpn_data.geometry import normalize
 from cpn_data.mesh import repair, subdivide
@@ -86,3 +86,35 @@ def test_split_points_bound_the_spacing():
     surface = mesh.sample(5000, seed=0)
     d, _ = cKDTree(pts).query(surface)
     assert len(pts) > 100 and d.max() <= 0.004 / np.sqrt(3) + 1e-9
+
+
+def test_torque_ratio_known_distance():
+    p1, p2 = np.array([[0.0, 0, 0], [0.0, 0, 0]]), np.array([[0.02, 0, 0], [0.0, 0.01, 0]])
+    # the centre 3 cm from the first line (width 2 cm), 1 cm from the second (width 1 cm)
+    np.testing.assert_allclose(torque_ratios(p1, p2, np.array([0.01, 0.03, 0.0])), [1.5, 1.0], atol=1e-9)
+
+
+def test_torque_test_rejects_a_thin_fin_far_from_the_body():
+    import trimesh
+
+    body = meshes.box((0.04, 0.04, 0.04))  # centred at the origin
+    fin = meshes.box((0.05, 0.006, 0.03))
+    fin.apply_translation((0.045, 0.0, 0.0))  # x from 0.02 to 0.07, 6 mm thick across y
+    mesh = trimesh.boolean.union([body, fin], engine="manifold")
+    solid, _ = repair(mesh, "test")
+    sub = subdivide(solid, CFG.max_edge)
+    on, off = (label_pairs(sub, cfg, np.random.default_rng(0), GRIPPER.width_margin)
+               for cfg in (CFG, LabelsConfig(max_pairs=600, torque_ratio=0.0)))
+    assert np.array_equal(on["p1"], off["p1"])  # the same pairs, only the labels differ
+    centre = np.asarray(sub.center_mass)
+    fin_tip = ((np.abs(on["widths"] - 0.006) < 1e-3) & (on["p1"][:, 0] > 0.045))
+    across_body = (np.abs(on["widths"] - 0.04) < 1e-3)
+    assert fin_tip.sum() > 5 and across_body.sum() > 20
+    # across the fin's tip: antipodal, with a free approach, but the centre of mass is over 5 widths away
+    assert off["label"][fin_tip].sum() > 0
+    assert (on["torque"][fin_tip] > 5).all() and on["label"][fin_tip].sum() == 0
+    # across the body the centre of mass is within a width of the line: the labels are the same
+    assert (on["torque"][across_body] < 1).all()
+    np.testing.assert_array_equal(on["label"][across_body], off["label"][across_body])
+    assert on["label"][across_body].sum() > 0
+    assert np.linalg.norm(centre[1:]) < 1e-3  # symmetric in y and z: the centre lies on the x axis

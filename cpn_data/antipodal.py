@@ -25,8 +25,8 @@ with an arm up to this distance, and the pads' friction resists it over a patch
 that a thin part keeps small: narrow pairs far from the centre of mass (a thin
 rim or fin at the end of an object) are the ones that slip. In physics trials
 of visible free positives under ``configs/stress.toml`` (400 grasps of 16
-procedural-test piles) the pairs above k = 3 slipped 11 times in 40, the others
-9 in 360.
+procedural-test piles, ``bench/bench_label_trials.py``) the pairs above k = 3
+failed 16 times in 37, the others 9 times in 362.
 """
 from __future__ import annotations
 

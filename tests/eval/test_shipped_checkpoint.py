@@ -20,12 +20,24 @@ def test_shipped_checkpoint_matches_default_profile():
     assert meta["tsdf_config"].shape == cfg.tsdf.shape
     assert meta["tsdf_config"].voxel_size == cfg.tsdf.voxel_size
     assert meta["tsdf_config"].truncation == cfg.tsdf.truncation
-    # validation over every labelled pair of its held-out scenes: AP at the data's own class balance
-    # (6.1 % positive, the hard mismatched negatives among the rest; chance is 0.06) and on a balanced
-    # resample: 0.755 and 0.976 (the default before the hand fit, on an earlier making of the same scenes:
-    # 0.732 and 0.970; before the pair normals 0.675 and 0.962). On the 80 held-out test scenes it scores
-    # 0.747, the default before it 0.726 (README, "Pair normals and the hand fit together")
+    # validation over every labelled pair of its held-out scenes, with the torque test in the labels: AP at the
+    # data's own class balance (5.7 % positive, the hard mismatched negatives among the rest; chance is 0.06)
+    # and on a balanced resample: 0.758 and 0.977 (the default before the torque test, on scenes without it:
+    # 0.755 and 0.976). On the 80 held-out test scenes with the torque test it scores 0.759, the default
+    # before it 0.709 (README, "The torque test")
     assert meta["metrics"]["val_ap"] > 0.75 and meta["metrics"]["val_balanced_ap"] > 0.97
+
+
+# the default before the torque test in the labels (README: "Pair normals and the hand fit together")
+BEFORE_TORQUE_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_before_torque.pt")
+
+
+def test_checkpoint_before_the_torque_test_matches_default_profile():
+    model, meta = load_model(BEFORE_TORQUE_CHECKPOINT)
+    assert meta["model_config"] == load_config().model
+    assert meta["metrics"]["val_ap"] > 0.75 and meta["metrics"]["val_balanced_ap"] > 0.97
+    s = _cube_scores(BEFORE_TORQUE_CHECKPOINT)
+    assert s["across_x"] > 0.9 and s["top_to_side"] < 0.1 and s["across_x_low"] < 0.1
 
 
 # the model with the hand-fit input and without the pair normals (README: "Hand fit, measured")
@@ -92,12 +104,13 @@ def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
 
 
 def test_default_checkpoint_learnt_the_cone_and_the_grasp_depth_in_every_orientation():
-    """Trained with hard mismatched negatives, the pair normals and the hand fit (README, "Hard mismatched
-    negatives", "The shipped model with pair normals" and "Pair normals and the hand fit together"): under
-    the 8 turns and mirrors the pair 34 deg off the normals and the low pair scored at most 0.005 (the
-    default before the hard negatives: up to 0.72), the pairs across 0.90-0.96, the pair 8 mm up 0.76-0.85
-    (the default before the hand fit 0.87, before the pair normals 0.70-0.71)."""
+    """Trained with hard mismatched negatives, the pair normals, the hand fit and the torque test (README,
+    "Hard mismatched negatives", "Pair normals and the hand fit together", "The torque test"): under the 8
+    turns and mirrors the pair 34 deg off the normals scored at most 0.015 and the low pair at most 0.007
+    (the default before the hard negatives: up to 0.72), the pairs across 0.96-0.99, the pair 8 mm up
+    0.94-0.97 (the default before the torque test 0.76-0.85, before the hand fit 0.87, before the pair
+    normals 0.70-0.71)."""
     s = _cube_scores(DEFAULT_CHECKPOINT, symmetries=True)
     assert max(s["diagonal"]) < 0.1 and max(s["top_to_side"]) < 0.1 and max(s["across_x_low"]) < 0.1
-    assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.85
-    assert min(s["across_x_8mm"]) > 0.7
+    assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.9
+    assert min(s["across_x_8mm"]) > 0.85

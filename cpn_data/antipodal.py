@@ -131,7 +131,8 @@ def label_pairs(mesh: trimesh.Trimesh, cfg, rng: np.random.Generator, width_marg
 
     cfg: LabelsConfig; width_margin: the hand opens to min(width + margin, MAX_WIDTH) (``gripper.width_margin``). Returns a dict of arrays p1, p2, n1, n2 (M, 3), label
     (M,) uint8, quality (M,) float32, free (M, A) bool, and the tests' parts: antipodal (M,) bool,
-    widths (M,) m, torque (M,) the torque ratio (:func:`torque_ratios`).
+    widths (M,) m, torque (M,) the torque ratio (:func:`torque_ratios`), torque_rejected (M,) bool: graspable
+    but for the torque test.
     """
     idx = sample_vertices(mesh, cfg.max_pairs, rng)
     keep, p2, n2 = opposite_contacts(mesh, idx, cfg.ray_length, cfg.ray_offset)
@@ -143,8 +144,8 @@ def label_pairs(mesh: trimesh.Trimesh, cfg, rng: np.random.Generator, width_marg
     points = split_points(np.asarray(mesh.vertices), np.asarray(mesh.faces), cfg.max_edge)
     free = free_approaches(points, p1, p2, cfg.approach_angles, width_margin, cfg.max_edge)
     torque = torque_ratios(p1, p2, np.asarray(mesh.center_mass, dtype=np.float64))
-    label = antipodal & (widths <= gripper.MAX_WIDTH) & free.any(axis=1)
-    if cfg.torque_ratio > 0:
-        label &= torque <= cfg.torque_ratio
+    graspable = antipodal & (widths <= gripper.MAX_WIDTH) & free.any(axis=1)
+    label = graspable & (torque <= cfg.torque_ratio) if cfg.torque_ratio > 0 else graspable
     return dict(p1=p1, p2=p2, n1=n1, n2=n2, label=label.astype(np.uint8), quality=quality.astype(np.float32),
-                free=free, antipodal=antipodal, widths=widths, torque=torque, sampled=len(idx))
+                free=free, antipodal=antipodal, widths=widths, torque=torque,
+                torque_rejected=graspable & ~label, sampled=len(idx))

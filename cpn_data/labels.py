@@ -37,8 +37,7 @@ def label_object(spec: ObjectSpec, cfg, rng: np.random.Generator) -> ObjectLabel
     stats = dict(report, vertices=int(len(mesh.vertices)), faces=int(len(mesh.faces)),
                  sampled=int(pairs["sampled"]), pairs=int(len(pairs["p1"])),
                  positives=int(pairs["label"].sum()), antipodal=int(pairs["antipodal"].sum()),
-                 torque_rejected=int((pairs["antipodal"] & free.any(axis=1) & (pairs["widths"] <= gripper.MAX_WIDTH)
-                                      & ~pairs["label"].astype(bool)).sum()),
+                 torque_rejected=int(pairs["torque_rejected"].sum()),
                  extent=[round(float(e), 5) for e in mesh.extents])
     return ObjectLabels(
         object=spec.name, source=spec.source, scale=float(spec.scale), friction=cfg.labels.friction,

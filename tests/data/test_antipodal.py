@@ -113,6 +113,8 @@ def test_torque_test_rejects_a_thin_fin_far_from_the_body():
     # across the fin's tip: antipodal, with a free approach, but the centre of mass is over 5 widths away
     assert off["label"][fin_tip].sum() > 0
     assert (on["torque"][fin_tip] > 5).all() and on["label"][fin_tip].sum() == 0
+    np.testing.assert_array_equal(on["torque_rejected"], off["label"].astype(bool) & ~on["label"].astype(bool))
+    assert not off["torque_rejected"].any()
     # across the body the centre of mass is within a width of the line: the labels are the same
     assert (on["torque"][across_body] < 1).all()
     np.testing.assert_array_equal(on["label"][across_body], off["label"][across_body])

@@ -277,6 +277,8 @@ class DetectConfig:
     level_quality: float = 0.0  # the same for the pairs of level rays only (low vertices, low_height; 0: off)
     quality_penalty: float = 2.0  # score taken off the pairs under min_quality or level_quality when the top
     #   pairs are picked (1 or more: they go only where too few others are left)
+    quality_weight: float = 1.0  # every pair's score is multiplied by its TSDF normals' antipodal quality to
+    #   this power before ranking (0: the scorer's score alone; README, "Normal-quality ranking")
     approaches: int = 32  # approach vectors per pair, spread over the arc not coming from below the table
     max_approach_z: float = 0.0  # approach vectors' z component at most this (0: none pointing up)
     table_clearance: float = 0.002  # grasp depth: the TCP moves back until the hand's lowest point is this far
@@ -302,7 +304,7 @@ class DetectConfig:
                   "collision_spacing", "pose_fraction", "nms_angle", "max_grasps", "doubt_distance")
         _nonnegative(self, "detect", "ray_min", "min_pairs", "max_occupied", "min_poses",
                      "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius", "clearance",
-                     "quality_penalty")
+                     "quality_penalty", "quality_weight")
         if self.speckle_radius > 1:  # cpn_eval.unknown packs two counts of a neighbourhood into one float32
             raise ConfigError(f"detect.speckle_radius must be 0 or 1, got {self.speckle_radius!r}")
         if self.symmetries not in (1, 2, 4, 8):

@@ -277,8 +277,8 @@ class DetectConfig:
     level_quality: float = 0.0  # the same for the pairs of level rays only (low vertices, low_height; 0: off)
     quality_penalty: float = 2.0  # score taken off the pairs under min_quality or level_quality when the top
     #   pairs are picked (1 or more: they go only where too few others are left)
-    quality_weight: float = 1.0  # every pair's score is multiplied by its TSDF normals' antipodal quality to
-    #   this power before ranking (0: the scorer's score alone; README, "Normal-quality ranking")
+    quality_weight: float = 1.0  # the cpn scorer multiplies the network's score of a pair by its TSDF normals'
+    #   antipodal quality to this power (0: the network alone; README, "Normal-quality ranking")
     approaches: int = 32  # approach vectors per pair, spread over the arc not coming from below the table
     max_approach_z: float = 0.0  # approach vectors' z component at most this (0: none pointing up)
     table_clearance: float = 0.002  # grasp depth: the TCP moves back until the hand's lowest point is this far

@@ -10,8 +10,7 @@ program can wrap it:
 1. contact sampling (:func:`cpn_eval.contacts.sample_contacts`) on the TSDF
    with its speckle filled: smoothing, marching cubes, ray search for the
    opposite contacts;
-2. scoring (:mod:`cpn_eval.scorers`) on the TSDF as given, each score times the pair's antipodal
-   quality to the power ``detect.quality_weight`` (0: the score alone): ``network`` time;
+2. scoring (:mod:`cpn_eval.scorers`) on the TSDF as given: ``network`` time;
 3. approach selection: the best ``detect.top_fraction`` of the pairs (at least
    ``detect.min_pairs``, at most ``detect.max_top_pairs``; pairs whose normals' antipodal quality is under
    ``detect.min_quality``, and pairs of level rays under ``detect.level_quality``, lose
@@ -194,8 +193,6 @@ class GraspDetector:
         if scores.shape != (len(contacts),):
             raise RuntimeError(f"scorer {self.scorer.name} returned shape {tuple(scores.shape)} "
                                f"for {len(contacts)} pairs")
-        if d.quality_weight > 0:  # rank by the score times the normals' antipodal quality to that power
-            scores = scores * antipodal_quality(contacts).to(scores.device).pow(d.quality_weight)
         sync_device(device)
         timings["network"] = 1e3 * (time.perf_counter() - t)
 

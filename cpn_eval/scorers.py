@@ -2,7 +2,8 @@
 
 A scorer maps contact pairs on a TSDF to scores in [0, 1], higher is better:
 
-- ``cpn``: the Contact-Point Network from a checkpoint (sigmoid of its logits);
+- ``cpn``: the Contact-Point Network from a checkpoint (sigmoid of its logits,
+  times the normals' antipodal quality to the power ``detect.quality_weight``);
 - ``antipodal``: no learning, how well the two TSDF-gradient normals line up
   with the contact line (the normal-based baseline of the paper);
 - ``random``: uniform scores from a seeded generator (a lower bound).
@@ -76,7 +77,8 @@ class RandomScorer:
 
 
 class CpnScorer:
-    """The Contact-Point Network: sigmoid of ``CPN.forward(tsdf (1, 1, nx, ny, nz), pairs (1, P, 2, 3))``.
+    """The Contact-Point Network: sigmoid of ``CPN.forward(tsdf (1, 1, nx, ny, nz), pairs (1, P, 2, 3))``,
+    times the pairs' :func:`antipodal_quality` to the power ``detect.quality_weight`` (0: the network alone).
 
     checkpoint: a ``*.pt`` written by training (loaded with
     ``cpn_train.checkpoint.load_model``); device: where the model runs; cfg:
@@ -84,7 +86,11 @@ class CpnScorer:
     settings give a model with the hand-fit input its numbers
     (:mod:`cpn_train.hand_fit`, on the contacts' grid) and ``detect.symmetries``
     the number of the grid's symmetries its scores are averaged over
-    (:func:`cpn_train.symmetry.symmetric_scores`); default the default profile.
+    (:func:`cpn_train.symmetry.symmetric_scores`) and ``detect.quality_weight``
+    the power of the normals' quality its scores are multiplied by (the
+    network calls a pair anywhere inside the friction cone positive; the
+    quality puts the pairs deepest inside it first; README, "Normal-quality
+    ranking"); default the default profile.
     """
 
     name = "cpn"
@@ -104,6 +110,7 @@ class CpnScorer:
         self.checkpoint = str(path)
         cfg = cfg if cfg is not None else load_config(None)
         self.symmetries = cfg.detect.symmetries
+        self.quality_weight = cfg.detect.quality_weight
         self.hand_fit = None
         if self.model.cfg.hand_fit:
             from cpn_train.hand_fit import HandFit
@@ -139,7 +146,10 @@ class CpnScorer:
                 if contacts.grid is None:
                     raise ValueError("a model with the hand-fit input needs the contacts' grid")
                 fit = self.hand_fit(x, contacts.grid, pairs)  # (P, 3)
-            return symmetric_scores(self.model, x, pairs, fit, self.symmetries, self._format).to(tsdf.device)
+            scores = symmetric_scores(self.model, x, pairs, fit, self.symmetries, self._format).to(tsdf.device)
+            if self.quality_weight > 0:
+                scores = scores * antipodal_quality(contacts).to(scores.device).pow(self.quality_weight)
+            return scores
 
 
 def make_scorer(name: str, checkpoint=None, device="cpu", seed: int = 0, cfg=None) -> Scorer:

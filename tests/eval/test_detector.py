@@ -20,7 +20,6 @@ from tests.eval.synthetic import box, cube_on_table, grid_for, lying_cylinder, r
 
 GRID = grid_for((64, 64, 48))
 CFG = Config()
-SCORE_ONLY = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, quality_weight=0.0))  # no quality in it
 
 
 def _hand_min_z(g: Grasp, margin: float) -> float:
@@ -274,7 +273,7 @@ def test_min_quality_sends_pairs_with_slanted_normals_last(clutter):
     """With detect.min_quality, a random scorer's grasps come only from pairs whose normals lie on the line."""
     vol = clutter
     q = 0.95
-    gated = dataclasses.replace(SCORE_ONLY, detect=dataclasses.replace(SCORE_ONLY.detect, min_quality=q))
+    gated = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, min_quality=q))
 
     def qualities(cfg):
         grasps, _, contacts, _ = GraspDetector(RandomScorer(seed=5), cfg).detect(vol)
@@ -283,37 +282,11 @@ def test_min_quality_sends_pairs_with_slanted_normals_last(clutter):
         pick = [int(np.argmin(np.abs(ends - g.contacts[None]).sum(axis=(1, 2)))) for g in grasps]
         return quality[pick], int((quality >= q).sum())
 
-    plain, _ = qualities(SCORE_ONLY)
+    plain, _ = qualities(CFG)
     kept, passing = qualities(gated)
     assert passing > CFG.detect.max_top_pairs  # enough pairs pass to fill every top pair
     assert len(kept) > 0 and (kept >= q).all()
     assert (plain < q).any()  # without it, random scores do pick such pairs
-
-
-def test_quality_weight_ranks_by_score_times_normal_quality(clutter):
-    """detect.quality_weight = w: every grasp's score is its pair's score times the pair's antipodal quality to
-    the power w, so a random scorer's grasps move to pairs whose normals lie nearer the contact line."""
-    vol = clutter
-    w = 2.0
-    plain = SCORE_ONLY
-    weighted = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, quality_weight=w))
-
-    def detect(cfg):
-        grasps, _, contacts, _ = GraspDetector(RandomScorer(seed=5), cfg).detect(vol)
-        raw = RandomScorer(seed=5).score(contacts.tsdf, contacts).numpy()  # the same draws
-        quality = antipodal_quality(contacts).numpy()
-        ends = torch.stack([contacts.p1, contacts.p2], dim=1).numpy()  # (N, 2, 3)
-        pick = [int(np.argmin(np.abs(ends - g.contacts[None]).sum(axis=(1, 2)))) for g in grasps]
-        return np.array([g.score for g in grasps]), raw[pick], quality[pick]
-
-    score, raw, quality = detect(plain)
-    assert len(score) > 5
-    np.testing.assert_allclose(score, raw, rtol=1e-5)  # off (0): the scorer's score alone
-    plain_quality = quality.mean()
-    score, raw, quality = detect(weighted)
-    assert len(score) > 5
-    np.testing.assert_allclose(score, raw * quality**w, rtol=1e-4, atol=1e-6)
-    assert quality.mean() > plain_quality + 0.05
 
 
 def test_level_quality_sends_only_slanted_level_ray_pairs_last(clutter):
@@ -338,18 +311,17 @@ def test_level_quality_sends_only_slanted_level_ray_pairs_last(clutter):
         pick = [int(np.argmin(np.abs(ends - g.contacts[None]).sum(axis=(1, 2)))) for g in grasps]
         return grasps, contacts.level.numpy()[pick], contacts
 
-    grasps, level, contacts = detect(1.0, SCORE_ONLY)
+    grasps, level, contacts = detect(1.0, CFG)
     assert len(level) > 0 and level.all()  # without it, the preferred level pairs make every grasp
     assert int(contacts.level.sum()) > 20 and (antipodal_quality(contacts)[contacts.level] < q).all()
     axis = contacts.u2 - contacts.u1  # the flag marks the level rays of low vertices
     assert (axis[contacts.level, 2].abs() < 1e-4).all() and (contacts.p1[contacts.level, 2] < CFG.detect.low_height).all()
-    gated = dataclasses.replace(SCORE_ONLY, detect=dataclasses.replace(SCORE_ONLY.detect, level_quality=q))
+    gated = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, level_quality=q))
     grasps, level, _ = detect(1.0, gated)
     assert len(level) > 0 and not level.any()  # every level pair is under q here, so none is picked ...
-    last, _, _ = detect(-2.0, SCORE_ONLY)  # ... and the rest are the grasps of the same random order without them
+    last, _, _ = detect(-2.0, CFG)  # ... and the rest are the grasps of the same random order without them
     assert [g.to_dict() for g in grasps] == [g.to_dict() for g in last]
     assert (antipodal_quality(contacts)[~contacts.level] < q).sum() > 100  # plenty of other pairs are under q
-    soft = dataclasses.replace(SCORE_ONLY, detect=dataclasses.replace(SCORE_ONLY.detect, level_quality=q,
-                                                                      quality_penalty=0.25))
+    soft = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, level_quality=q, quality_penalty=0.25))
     _, level, _ = detect(1.0, soft)  # level pairs lose a quarter of their score: the best of them still go on
     assert level.any() and not level.all()

@@ -11,6 +11,16 @@ from cpn_eval.contacts import Contacts
 from cpn_eval.scorers import AntipodalScorer, CpnScorer, RandomScorer, make_scorer
 
 
+def _network_only():
+    """The default profile with detect.quality_weight = 0: the cpn scorer's score is the network's alone."""
+    import dataclasses
+
+    from cpn_data.config import load_config
+
+    cfg = load_config(None)
+    return dataclasses.replace(cfg, detect=dataclasses.replace(cfg.detect, quality_weight=0.0))
+
+
 def _contacts(n1, n2, p1=None, p2=None) -> Contacts:
     n = len(n1)
     p1 = torch.zeros(n, 3) if p1 is None else torch.as_tensor(p1, dtype=torch.float32)
@@ -56,11 +66,43 @@ def test_cpn_scorer_is_the_sigmoid_of_the_network(tmp_path):
     u2 = torch.rand(30, 3) * torch.tensor([15.0, 11, 9])
     c = _contacts(n1=torch.zeros(30, 3), n2=torch.zeros(30, 3))
     c.u1, c.u2 = u1, u2
-    got = CpnScorer(tmp_path / "c.pt").score(tsdf, c)
+    got = CpnScorer(tmp_path / "c.pt", cfg=_network_only()).score(tsdf, c)
     with torch.no_grad():
         want = torch.sigmoid(model(tsdf[None, None], torch.stack([u1, u2], 1)[None]))[0]
     np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-5)
     assert CpnScorer(tmp_path / "c.pt").score(tsdf, _contacts(np.zeros((0, 3)), np.zeros((0, 3)))).shape == (0,)
+
+
+def test_cpn_scorer_multiplies_the_network_by_the_normals_quality(tmp_path):
+    """detect.quality_weight w: the score is the network's times the antipodal quality to the power w
+    (1 in the default profile, 0 in the paper's)."""
+    import dataclasses
+
+    from cpn_data.config import load_config
+    from cpn_data.resources import shipped
+    from cpn_train.checkpoint import save_checkpoint
+    from cpn_train.model import CPN
+
+    torch.manual_seed(0)
+    model = CPN(ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16,), groups=2, hand_fit=0)).eval()
+    save_checkpoint(tmp_path / "c.pt", model, TsdfConfig(), epoch=1, metrics={})
+    tsdf = torch.rand(16, 12, 10) * 2 - 1
+    t = math.radians(60)
+    c = _contacts(n1=[[-1, 0, 0], [-1, 0, 0], [-1, 0, 0], [0, 0, 1]],
+                  n2=[[1, 0, 0], [math.cos(t), math.sin(t), 0], [-1, 0, 0], [1, 0, 0]])
+    c.u1, c.u2 = torch.rand(4, 3) * 9, torch.rand(4, 3) * 9
+    quality = np.array([1.0, 1.0 / 3.0, 0.0, 0.0])  # test_antipodal_known_answers
+    network = CpnScorer(tmp_path / "c.pt", cfg=_network_only()).score(tsdf, c).numpy()
+    assert (network > 0.05).all()
+    default = CpnScorer(tmp_path / "c.pt").score(tsdf, c).numpy()
+    np.testing.assert_allclose(default, network * quality, atol=1e-6)
+    cfg = load_config(None)
+    squared = dataclasses.replace(cfg, detect=dataclasses.replace(cfg.detect, quality_weight=2.0))
+    np.testing.assert_allclose(CpnScorer(tmp_path / "c.pt", cfg=squared).score(tsdf, c).numpy(),
+                               network * quality**2, atol=1e-6)
+    assert cfg.detect.quality_weight == 1.0 and load_config(shipped("configs/paper.toml")).detect.quality_weight == 0.0
+    # the baselines are left as they are
+    np.testing.assert_allclose(AntipodalScorer().score(c.tsdf, c).numpy(), quality, atol=1e-6)
 
 
 def test_cpn_scorer_gives_a_hand_fit_model_its_numbers_on_the_contacts_grid(tmp_path):
@@ -83,7 +125,7 @@ def test_cpn_scorer_gives_a_hand_fit_model_its_numbers_on_the_contacts_grid(tmp_
     with pytest.raises(ValueError, match="needs the contacts' grid"):
         CpnScorer(tmp_path / "c.pt").score(tsdf, c)
     c.grid = grid
-    got = CpnScorer(tmp_path / "c.pt").score(tsdf, c)
+    got = CpnScorer(tmp_path / "c.pt", cfg=_network_only()).score(tsdf, c)
     fit = HandFit(4, load_config(None))(tsdf, grid, u)
     assert fit[:, 0].min() < fit[:, 0].max()  # the pairs differ in how free they are
     with torch.no_grad():
@@ -106,7 +148,7 @@ def test_cpn_scorer_averages_over_the_configured_symmetries(tmp_path):
     save_checkpoint(tmp_path / "c.pt", model, TsdfConfig(), epoch=1, metrics={})
     tsdf = torch.rand(16, 16, 10) * 2 - 1
     u = torch.rand(30, 2, 3) * torch.tensor([15.0, 15, 9])
-    cfg = load_config(None)
+    cfg = _network_only()
     cfg8 = dataclasses.replace(cfg, detect=dataclasses.replace(cfg.detect, symmetries=8))
     plain, averaged = CpnScorer(tmp_path / "c.pt", cfg=cfg), CpnScorer(tmp_path / "c.pt", cfg=cfg8)
 

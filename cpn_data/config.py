@@ -236,6 +236,8 @@ class TrainConfig:
     # in the loss (README, "Consistency across the symmetries")
     consistency: float = 0.0  # > 0 (needs symmetry_views = 2): the mean squared difference of the two views'
     # scores, times this, joins the loss (0: off)
+    graded_positives: float = 0.0  # > 0: a positive pair's target is its antipodal quality on the scene's clean
+    # TSDF to this power instead of 1 (0: the binary labels; cpn_train.pair_quality)
     val_fraction: float = 0.1  # share of scenes held out for validation (split by scene, at least one)
     augment: bool = True  # random 90-degree turns about z (square xy grid) and x/y flips
     num_workers: int = 0  # DataLoader worker processes
@@ -244,7 +246,7 @@ class TrainConfig:
 
     def __post_init__(self):
         _positive(self, "train", "epochs", "batch_size", "lr", "lr_decay", "pairs_per_volume", "pos_weight")
-        _nonnegative(self, "train", "weight_decay", "num_workers", "seed", "consistency")
+        _nonnegative(self, "train", "weight_decay", "num_workers", "seed", "consistency", "graded_positives")
         if self.symmetry_views not in (1, 2):
             raise ConfigError(f"train.symmetry_views must be 1 or 2, got {self.symmetry_views!r}")
         if self.consistency > 0 and self.symmetry_views != 2:

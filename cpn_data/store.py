@@ -324,3 +324,10 @@ def read_scene_volume(path: Path, n: int | str) -> tuple[np.ndarray, np.ndarray,
         grid = dict(origin=np.asarray(f.attrs["origin"]), voxel_size=float(f.attrs["voxel_size"]),
                     truncation=float(f.attrs["truncation"]))
         return vol[()].astype(np.float32), pairs["pos"][()], pairs["neg"][()], grid
+
+
+def read_clean_tsdf(path: Path) -> np.ndarray:
+    """The scene's ``tsdf_clean`` (nx, ny, nz) as float32: the TSDF of noise-free depth from all its views."""
+    with _open(path, "scene") as f:
+        _check_scene_version(f, path)
+        return f["tsdf_clean"][()].astype(np.float32)

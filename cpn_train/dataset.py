@@ -18,7 +18,8 @@ from torch.utils.data import Dataset
 
 from cpn_data.errors import InputError
 from cpn_data.grid import Grid
-from cpn_data.store import read_scene_volume, scene_volume_keys
+from cpn_data.store import read_clean_tsdf, read_scene_volume, scene_volume_keys
+from cpn_train.pair_quality import clean_pair_quality
 from cpn_train.symmetry import augment
 
 
@@ -100,26 +101,31 @@ def draw_pairs(pos: np.ndarray, neg: np.ndarray, count: int, natural_fraction: f
 
 
 class SceneVolumes(Dataset):
-    """Samples ``{"tsdf": (1, nx, ny, nz), "pairs": (P, 2, 3), "labels": (P,), "index": ()}``, and
-    ``"hand_fit": (P, 3)`` when the attribute ``hand_fit`` holds a :class:`cpn_train.hand_fit.HandFit`
+    """Samples ``{"tsdf": (1, nx, ny, nz), "pairs": (P, 2, 3), "labels": (P,), "index": ()}``,
+    ``"targets": (P,)`` with ``graded`` > 0 (training draws only), and ``"hand_fit": (P, 3)`` when the attribute ``hand_fit`` holds a :class:`cpn_train.hand_fit.HandFit`
     (computed on the volume as augmented, on the scene's grid).
 
     files: scene files; pairs_per_volume: P, or None for every labelled pair
     of the volume (P varies: load with batch size 1); otherwise drawn by :func:`draw_pairs` with
     ``natural_fraction``; augment: random turns (square xy
     grid) and flips; seed: see the module docstring; shape: (nx, ny, nz) every
-    volume must have, if given. Missing or corrupt files raise InputError
+    volume must have, if given; graded: ``train.graded_positives`` (> 0: the
+    targets are the labels with each positive's 1 replaced by its
+    :func:`cpn_train.pair_quality.clean_pair_quality` to this power; smooth:
+    the detector's (kernel, sigma2) for it). Missing or corrupt files raise InputError
     naming the file when the dataset is built.
     """
 
     def __init__(self, files: list[Path], pairs_per_volume: int | None, augment: bool = False, seed: int = 0,
-                 shape: tuple[int, int, int] | None = None, natural_fraction: float = 0.0):
+                 shape: tuple[int, int, int] | None = None, natural_fraction: float = 0.0, graded: float = 0.0,
+                 smooth: tuple[int, float] = (3, 0.7)):
         self.files = [Path(f) for f in files]
         self.shape = tuple(shape) if shape is not None else None
         self.items = [(f, n) for f in self.files for n in scene_volume_keys(f)]
         self.pairs_per_volume = pairs_per_volume
         self.natural_fraction = natural_fraction
         self.augment = augment
+        self.graded, self.smooth = graded, smooth
         self.seed = seed
         self.epoch = 0
         self.hand_fit = None  # a HandFit, for a model with the hand-fit input
@@ -148,6 +154,11 @@ class SceneVolumes(Dataset):
             labels = np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.float32)
         else:
             pairs, labels = draw_pairs(pos, neg, self.pairs_per_volume, self.natural_fraction, rng)
+        targets = None
+        if self.graded > 0 and self.pairs_per_volume is not None:  # before augmenting: the quality keeps
+            positive = labels > 0.5
+            targets = labels.copy()
+            targets[positive] = clean_pair_quality(read_clean_tsdf(path), pairs[positive], *self.smooth) ** self.graded
         if self.augment:
             square = volume.shape[0] == volume.shape[1]
             turns = int(rng.integers(4)) if square else 0
@@ -155,6 +166,8 @@ class SceneVolumes(Dataset):
             volume, pairs = augment(volume, pairs, turns, flip_x, flip_y)
         out = {"tsdf": torch.from_numpy(volume)[None], "pairs": torch.from_numpy(pairs),
                "labels": torch.from_numpy(labels), "index": idx}
+        if targets is not None:
+            out["targets"] = torch.from_numpy(targets)
         if self.hand_fit is not None:  # turns about z and x/y flips keep the table where it is
             g = Grid(tuple(float(v) for v in grid["origin"]), tuple(volume.shape), grid["voxel_size"])
             out["hand_fit"] = self.hand_fit(out["tsdf"][0], g, out["pairs"])

@@ -123,7 +123,7 @@ def step_loss(net, tsdf: torch.Tensor, pairs: torch.Tensor, labels: torch.Tensor
     """The loss of one training step and the (B, P) logits of the batch as given.
 
     tsdf: (B, 1, nx, ny, nz); pairs: (B, P, 2, 3) voxel coordinates; labels:
-    (B, P); fit: (B, P, 3) hand-fit numbers or None. Plain (``which`` None):
+    (B, P) targets in [0, 1] (0/1, or graded: ``train.graded_positives``); fit: (B, P, 3) hand-fit numbers or None. Plain (``which`` None):
     the BCE of the logits. With ``which`` (B,) the batch is scored a second
     time with sample b under ``SYMMETRIES[which[b]]`` (one forward pass over
     both views, ``train.symmetry_views`` = 2): the loss is the mean BCE of the
@@ -193,6 +193,7 @@ def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
     stored["train"].setdefault("natural_fraction", 0.0)  # runs from before the setting drew balanced pairs
     stored["train"].setdefault("consistency", 0.0)  # ... and from before consistency had no such term
     stored["train"].setdefault("symmetry_views", 2 if stored["train"]["consistency"] > 0 else 1)  # it came with one
+    stored["train"].setdefault("graded_positives", 0.0)  # ... and from before graded targets had binary ones
     stored["model"] = {"pair_geometry": False, "pair_normals": False, "hand_fit": 0, "antialias": False,  # ... read no extra inputs
                        **stored["model"]}  # and did not blur
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
@@ -257,7 +258,7 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
         raise ConfigError(f"train.symmetry_views = {tc.symmetry_views} needs a grid square in x and y (its views are "
                           f"90-degree turns), the data's is {tsdf_cfg.shape[0]} x {tsdf_cfg.shape[1]}")
     train_set = SceneVolumes(train_files, tc.pairs_per_volume, tc.augment, tc.seed, tsdf_cfg.shape,
-                             tc.natural_fraction)
+                             tc.natural_fraction, tc.graded_positives, (cfg.tsdf.smooth_kernel, cfg.tsdf.smooth_sigma2))
     val_set = SceneVolumes(val_files or train_files, None, False, tc.seed, tsdf_cfg.shape)  # every pair
     leaked = [f for f in files if held_out_names(scene_object_names(f))]
     digest = data_digest(files)
@@ -341,9 +342,10 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
             for batch in bar:
                 tsdf = batch["tsdf"].to(dev, non_blocking=True)  # (B, 1, nx, ny, nz)
                 pairs = batch["pairs"].to(dev, non_blocking=True)  # (B, P, 2, 3)
-                labels = batch["labels"].to(dev, non_blocking=True)  # (B, P)
+                labels = batch["labels"].to(dev, non_blocking=True)  # (B, P) 0/1
+                targets = batch["targets"].to(dev, non_blocking=True) if "targets" in batch else labels  # graded
                 which = other_symmetries(len(tsdf), views) if tc.symmetry_views == 2 else None
-                loss, logits = step_loss(net, tsdf, pairs, labels, _hand_fit(batch, dev), pos_weight, which,
+                loss, logits = step_loss(net, tsdf, pairs, targets, _hand_fit(batch, dev), pos_weight, which,
                                          tc.consistency, amp_dtype)
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()

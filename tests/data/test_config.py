@@ -77,6 +77,9 @@ def test_wrong_type_and_bad_value(tmp_path):
     p.write_text("[detect]\nquality_weight = -0.5\n")
     with pytest.raises(ConfigError, match="detect.quality_weight must be"):
         load_config(p)
+    p.write_text("[train]\ngraded_positives = -1.0\n")
+    with pytest.raises(ConfigError, match="train.graded_positives must be"):
+        load_config(p)
     p.write_text("[scene]\nhard_mismatch_angle = 10.0\n")  # below scene.mismatch_angle: an empty band
     with pytest.raises(ConfigError, match=r"scene.hard_mismatch_angle must lie in \(scene.mismatch_angle, 90\]"):
         load_config(p)

@@ -224,6 +224,7 @@ def test_a_run_from_before_natural_fraction_resumes(scenes, tmp_path):
     state = torch.load(last, weights_only=True)
     del state["train_state"]["train_config"]["natural_fraction"], state["train_state"]["best_metric"]
     del state["train_state"]["train_config"]["symmetry_views"], state["config"]["model"]["antialias"]
+    del state["train_state"]["train_config"]["graded_positives"]  # ... and train.graded_positives (binary targets)
     del state["config"]["model"]["pair_normals"]
     state["train_state"]["best"] = 2.0  # an AP no run can beat
     torch.save(state, last)

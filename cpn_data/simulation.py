@@ -73,10 +73,13 @@ class SettleResult:
 
 
 class Body:
-    """One rigid body. ``T_body_com`` is the centre-of-mass frame in the body (object) frame."""
+    """One rigid body. ``T_body_com`` is the centre-of-mass frame in the body (object) frame; ``scale`` the
+    uniform scale its collision parts were loaded at (for an :class:`ObjectShape`: its mesh's scale against
+    the object's own mesh)."""
 
-    def __init__(self, world: "World", uid: int, name: str, T_body_com: np.ndarray, static: bool):
-        self.world, self.uid, self.name, self.static = world, uid, name, static
+    def __init__(self, world: "World", uid: int, name: str, T_body_com: np.ndarray, static: bool,
+                 scale: float = 1.0):
+        self.world, self.uid, self.name, self.static, self.scale = world, uid, name, static, scale
         self.T_body_com = T_body_com
         self.T_com_body = invert_transform(T_body_com)
 
@@ -213,7 +216,7 @@ class World:
                                        baseOrientation=matrix_to_quat(T_world_com[:3, :3]),
                                        baseInertialFramePosition=T_body_com[:3, 3], physicsClientId=self.client)
         pybullet.changeDynamics(uid, -1, lateralFriction=friction, physicsClientId=self.client)
-        body = Body(self, uid, name, T_body_com, static=static)
+        body = Body(self, uid, name, T_body_com, static=static, scale=collision_scale)
         (self.static if static else self.bodies).append(body)
         return body
 

@@ -104,6 +104,18 @@ def _grasp_record(grasp) -> dict | None:
     return None if grasp is None else grasp.to_dict()
 
 
+def object_poses(world) -> list[dict]:
+    """The objects as an attempt finds them: ``[{"name", "scale", "pose"}, ...]``, one per dynamic body.
+
+    pose: T_world_object (4 x 4 nested lists, metres); scale: the body's mesh
+    against the object's own, so world = pose @ (scale * the object's vertices),
+    as a scene file's ``objects/scales`` (DESIGN.md section 4). With them an
+    attempt's grasp can be labelled afterwards on the true geometry.
+    """
+    return [{"name": b.name, "scale": round(float(b.scale), 6), "pose": np.round(b.pose(), 6).tolist()}
+            for b in world.bodies]
+
+
 def _attempt_hand(job: EvalJob, world, detector, rng) -> tuple:
     cfg = job.cfg
     t = time.perf_counter()
@@ -211,6 +223,7 @@ def run_attempts(job: EvalJob, world, index: int, rng, max_attempts: int, name: 
             end = "two_failures" if e.max_failures == 2 else f"{e.max_failures}_failures"
             break
         t0 = time.perf_counter()
+        before = object_poses(world)
         if e.robot == "hand":
             grasp, outcome, result, timing = _attempt_hand(job, world, detector, rng)
         elif job.open_loop:
@@ -233,7 +246,8 @@ def run_attempts(job: EvalJob, world, index: int, rng, max_attempts: int, name: 
         timing["total"] = 1e3 * (time.perf_counter() - t0)
         record = {"grasp": _grasp_record(grasp), "success": bool(outcome.success), "reason": outcome.reason,
                   "held": outcome.held, "opening": round(outcome.opening, 4), "detail": outcome.detail, "fell_out": gone,
-                  "objects_left": len(world.bodies), "timing_ms": {k: round(v, 1) for k, v in timing.items()}}
+                  "objects_left": len(world.bodies), "objects_before": before,
+                  "timing_ms": {k: round(v, 1) for k, v in timing.items()}}
         if png and len(attempts) < e.png_attempts:
             record["png"] = _png(job, f"{name}_attempt_{len(attempts)}", result, grasp, outcome)
         attempts.append(record)

@@ -1,6 +1,7 @@
 """cpn eval-clutter end to end on a tiny object set: results.json, resume, shards, CLI."""
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -52,6 +53,33 @@ def test_results_json(full_run):
             assert a["timing_ms"]["detect"] > 0 and a["reason"] in ("success", "slipped", "collision")
     assert (out / "png" / "round_000000_scene.png").is_file()
     assert list((out / "png").glob("round_000000_attempt_0*.png"))
+
+
+HALF_SIZES = {"cube": np.array([0.02, 0.02, 0.02]), "block": np.array([0.015, 0.025, 0.03])}  # the boxes above
+
+
+def test_each_attempt_records_the_objects_it_found(full_run):
+    _, results = full_run
+    on_surface = 0
+    for r in results["rounds"]:
+        for k, a in enumerate(r["attempts"]):
+            before = a["objects_before"]
+            assert len(before) == (r["objects"] if k == 0 else r["attempts"][k - 1]["objects_left"])
+            for obj in before:
+                T = np.asarray(obj["pose"])
+                assert obj["name"] in HALF_SIZES and 0.5 < obj["scale"] < 2  # eval.pile_scale about 1
+                assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-4) and T[2, 3] > 0  # resting, above
+            # a lifted grasp held an object: its contacts lie on one of the boxes as posed and scaled
+            if a["success"]:
+                def gap(obj, c):  # distance (m, world) of world point c from the scaled box's surface
+                    T, s = np.asarray(obj["pose"]), obj["scale"]
+                    p = (np.linalg.inv(T) @ np.r_[c, 1.0])[:3] / s
+                    q = np.abs(p) - HALF_SIZES[obj["name"]]
+                    return s * abs(np.linalg.norm(np.maximum(q, 0)) + min(q.max(), 0))
+                best = min(max(gap(obj, c) for c in a["grasp"]["contacts"]) for obj in before)
+                assert best < 0.004, best  # within about a voxel of the true surface
+                on_surface += 1
+    assert on_surface >= 1
 
 
 def test_resume_gives_the_same_rounds(objects, full_run, tmp_path):

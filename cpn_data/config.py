@@ -236,7 +236,7 @@ class TrainConfig:
     # in the loss (README, "Consistency across the symmetries")
     consistency: float = 0.0  # > 0 (needs symmetry_views = 2): the mean squared difference of the two views'
     # scores, times this, joins the loss (0: off)
-    graded_positives: float = 0.0  # > 0: a positive pair's target is its antipodal quality on the scene's clean
+    graded_positives: float = 1.0  # > 0: a positive pair's target is its antipodal quality on the scene's clean
     # TSDF to this power instead of 1 (0: the binary labels; cpn_train.pair_quality)
     val_fraction: float = 0.1  # share of scenes held out for validation (split by scene, at least one)
     augment: bool = True  # random 90-degree turns about z (square xy grid) and x/y flips

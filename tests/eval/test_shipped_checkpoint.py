@@ -22,10 +22,24 @@ def test_shipped_checkpoint_matches_default_profile():
     assert meta["tsdf_config"].truncation == cfg.tsdf.truncation
     # validation over every labelled pair of its held-out scenes, with the torque test in the labels: AP at the
     # data's own class balance (5.7 % positive, the hard mismatched negatives among the rest; chance is 0.06)
-    # and on a balanced resample: 0.758 and 0.977 (the default before the torque test, on scenes without it:
-    # 0.755 and 0.976). On the 80 held-out test scenes with the torque test it scores 0.759, the default
-    # before it 0.709 (README, "The torque test")
+    # and on a balanced resample: 0.742 and 0.975. Trained with graded positives (README, "Graded
+    # positives"), it ranks the positives by their quality and gives up a little AP on the 0/1 labels: the
+    # default before it scored 0.758 and 0.977
+    assert meta["metrics"]["val_ap"] > 0.735 and meta["metrics"]["val_balanced_ap"] > 0.97
+
+
+# the default before graded positives, trained on the 0/1 labels with the torque test (README: "The torque test")
+BEFORE_GRADED_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_before_graded.pt")
+
+
+def test_checkpoint_before_graded_positives_matches_default_profile_and_learnt():
+    model, meta = load_model(BEFORE_GRADED_CHECKPOINT)
+    assert meta["model_config"] == load_config().model
     assert meta["metrics"]["val_ap"] > 0.75 and meta["metrics"]["val_balanced_ap"] > 0.97
+    # under the 8 turns and mirrors: the pairs across 0.96-0.99, the pair 8 mm up 0.94-0.97
+    s = _cube_scores(BEFORE_GRADED_CHECKPOINT, symmetries=True)
+    assert max(s["diagonal"]) < 0.1 and max(s["top_to_side"]) < 0.1 and max(s["across_x_low"]) < 0.1
+    assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.9 and min(s["across_x_8mm"]) > 0.85
 
 
 # the default before the torque test in the labels (README: "Pair normals and the hand fit together")
@@ -107,10 +121,11 @@ def test_default_checkpoint_learnt_the_cone_and_the_grasp_depth_in_every_orienta
     """Trained with hard mismatched negatives, the pair normals, the hand fit and the torque test (README,
     "Hard mismatched negatives", "Pair normals and the hand fit together", "The torque test"): under the 8
     turns and mirrors the pair 34 deg off the normals scored at most 0.015 and the low pair at most 0.007
-    (the default before the hard negatives: up to 0.72), the pairs across 0.96-0.99, the pair 8 mm up
-    0.94-0.97 (the default before the torque test 0.76-0.85, before the hand fit 0.87, before the pair
-    normals 0.70-0.71)."""
+    (the default before the hard negatives: up to 0.72). Trained with graded positives, whose targets are
+    the pairs' clean-TSDF quality, it scores the pairs across 0.95-0.98 (the one higher up 0.87-0.95) and the
+    pair 8 mm up 0.84-0.93 (the default before it: 0.96-0.99 and 0.94-0.97; before the torque test 0.76-0.85,
+    before the hand fit 0.87, before the pair normals 0.70-0.71)."""
     s = _cube_scores(DEFAULT_CHECKPOINT, symmetries=True)
     assert max(s["diagonal"]) < 0.1 and max(s["top_to_side"]) < 0.1 and max(s["across_x_low"]) < 0.1
-    assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.9
-    assert min(s["across_x_8mm"]) > 0.85
+    assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.85
+    assert min(s["across_x_8mm"]) > 0.8

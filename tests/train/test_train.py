@@ -99,6 +99,10 @@ def test_train_writes_checkpoints_metrics_curves_and_resumes_exactly(scenes, tmp
 
 
 def test_torchrun_two_processes_gives_one_model_and_one_set_of_files(scenes, tiny_toml, tmp_path):
+    # 0/1 targets: with graded ones the first Adam steps of this tiny run follow the float summation order,
+    # which differs between a one-thread rank and a two-thread process (weights 1.8e-4 apart after 2 epochs,
+    # against 1.4e-7 with 0/1 targets; either way each setting repeats bit for bit)
+    tiny_toml.write_text(tiny_toml.read_text() + "graded_positives = 0.0\n")
     run = tmp_path / "ddp"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")]))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
@@ -229,7 +233,8 @@ def test_a_run_from_before_natural_fraction_resumes(scenes, tmp_path):
     state["train_state"]["best"] = 2.0  # an AP no run can beat
     torch.save(state, last)
     old = dataclasses.replace(tiny_config(epochs=2), train=dataclasses.replace(tiny_config(epochs=2).train,
-                                                                               natural_fraction=0.0))
+                                                                               natural_fraction=0.0,
+                                                                               graded_positives=0.0))
     best_before = (run / "checkpoints" / "best.pt").stat().st_mtime_ns
     train(old, scenes, run, resume=True, device="cpu")
     assert (run / "checkpoints" / "best.pt").stat().st_mtime_ns != best_before  # epoch 2 became the best

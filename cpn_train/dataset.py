@@ -102,8 +102,9 @@ def draw_pairs(pos: np.ndarray, neg: np.ndarray, count: int, natural_fraction: f
 
 class SceneVolumes(Dataset):
     """Samples ``{"tsdf": (1, nx, ny, nz), "pairs": (P, 2, 3), "labels": (P,), "index": ()}``,
-    ``"targets": (P,)`` with ``graded`` > 0 (training draws only), and ``"hand_fit": (P, 3)`` when the attribute ``hand_fit`` holds a :class:`cpn_train.hand_fit.HandFit`
-    (computed on the volume as augmented, on the scene's grid).
+    ``"targets": (P,)`` with ``graded`` > 0 (training draws only), and ``"hand_fit": (P, 3)`` when the
+    attribute ``hand_fit`` holds a :class:`cpn_train.hand_fit.HandFit` (computed on the volume as
+    augmented, on the scene's grid).
 
     files: scene files; pairs_per_volume: P, or None for every labelled pair
     of the volume (P varies: load with batch size 1); otherwise drawn by :func:`draw_pairs` with
@@ -139,10 +140,12 @@ class SceneVolumes(Dataset):
 
     def __getitem__(self, idx: int) -> dict:
         path, n = self.items[idx]
+        graded = self.graded > 0 and self.pairs_per_volume is not None
         try:
             volume, pos, neg, grid = read_scene_volume(path, n)
+            clean = read_clean_tsdf(path) if graded else None
         except OSError as exc:
-            raise InputError(f"{path}: corrupt scene file, cannot read tsdf/{n} ({exc})") from None
+            raise InputError(f"{path}: corrupt scene file, cannot read tsdf/{n} or tsdf_clean ({exc})") from None
         if self.shape is not None and volume.shape != self.shape:
             raise InputError(f"{path}: tsdf/{n} has shape {list(volume.shape)}, expected {list(self.shape)} "
                              "like the other scenes")
@@ -155,10 +158,10 @@ class SceneVolumes(Dataset):
         else:
             pairs, labels = draw_pairs(pos, neg, self.pairs_per_volume, self.natural_fraction, rng)
         targets = None
-        if self.graded > 0 and self.pairs_per_volume is not None:  # before augmenting: the quality keeps
+        if graded:  # before augmenting: the quality keeps
             positive = labels > 0.5
             targets = labels.copy()
-            targets[positive] = clean_pair_quality(read_clean_tsdf(path), pairs[positive], *self.smooth) ** self.graded
+            targets[positive] = clean_pair_quality(clean, pairs[positive], *self.smooth) ** self.graded
         if self.augment:
             square = volume.shape[0] == volume.shape[1]
             turns = int(rng.integers(4)) if square else 0

@@ -73,3 +73,14 @@ def test_the_loss_reads_graded_targets():
     loss_one, _ = step_loss(net, tsdf, pairs, torch.ones_like(target), None, torch.tensor(1.0))
     entropy = -(target * target.log() + (1 - target) * (1 - target).log()).mean()
     assert loss_self.item() == pytest.approx(entropy.item(), rel=1e-4) and loss_one.item() > loss_self.item()
+
+
+def test_a_damaged_clean_tsdf_is_named_only_when_graded_targets_need_it(tmp_path):
+    from cpn_data.errors import InputError
+    from tests.train.train_fixtures import damage_dataset, write_scenes
+
+    path = write_scenes(tmp_path, 1)[0]
+    damage_dataset(path, "tsdf_clean")
+    assert "targets" not in SceneVolumes([path], 16, seed=0)[0]  # 0/1 targets never read it
+    with pytest.raises(InputError, match=r"scene_000\.h5: .*(corrupt|damaged) scene file"):
+        SceneVolumes([path], 16, seed=0, graded=1.0)[0]

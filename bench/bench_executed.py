@@ -38,7 +38,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from cpn_data.antipodal import torque_ratios  # noqa: E402
+from cpn_data.antipodal import antipodal_quality, torque_ratios  # noqa: E402
 from cpn_data.config import load_config  # noqa: E402
 from cpn_data.store import read_labels  # noqa: E402
 from cpn_eval.clutter import read_records  # noqa: E402
@@ -59,11 +59,9 @@ class LabelledObject:
         """c: (2, 3) contacts, object frame (m) -> the figures of the module docstring."""
         _, dist, tri = self.mesh.nearest.on_surface(c)
         n = np.asarray(self.mesh.face_normals)[tri]  # outward
-        g = c[1] - c[0]
-        width = float(np.linalg.norm(g))
-        g = g / max(width, 1e-12)
-        cos = np.minimum(-(n[0] @ g), n[1] @ g)  # the worse of the two contacts
-        angle = float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+        width = float(np.linalg.norm(c[1] - c[0]))
+        worst, _ = antipodal_quality(c[:1], c[1:], n[:1], n[1:])  # the worse of the two contacts' angles
+        angle = float(np.degrees(worst[0]))
         return {"off_surface_mm": round(1e3 * float(dist.max()), 2), "angle_deg": round(angle, 1),
                 "in_cone": bool(angle <= np.degrees(np.arctan(self.friction))),
                 "torque": round(float(torque_ratios(c[:1], c[1:], self.centre)[0]), 3),
@@ -129,25 +127,26 @@ def main() -> None:
         sys.exit(f"error: --labels {args.labels}: folder not found")
     torque = load_config(args.config).labels.torque_ratio
     rows = [row for out in args.out for row in attempt_rows(read_records(out / "rounds"), args.labels)]
-    for r in rows:
-        r["passes"] = bool(r["in_cone"] and r["torque"] <= torque)
     if not rows:
         sys.exit("error: no attempt holds objects_before (runs from before eval-clutter recorded them?)")
+    for r in rows:
+        r["passes"] = bool(r["in_cone"] and r["torque"] <= torque)
+    surface = {"on (< 2 mm)": lambda v: v < 2, "off (>= 2 mm)": lambda v: v >= 2}
+    cone = {"inside": lambda v: v, "outside": lambda v: not v}
+    torques = {f"<= {torque}": lambda v: v <= torque, f"> {torque}": lambda v: v > torque}
+    tests = {"pass": lambda v: v, "fail": lambda v: not v}
+    narrow = [r for r in rows if r["width_mm"] < 20]
     doc = {
         "attempts": len(rows), "slipped": sum(r["reason"] == "slipped" for r in rows),
-        "by_surface": tally(rows, "off_surface_mm", {"on (< 2 mm)": lambda v: v < 2, "off (>= 2 mm)": lambda v: v >= 2}),
-        "by_cone": tally(rows, "in_cone", {"inside": lambda v: v, "outside": lambda v: not v}),
-        "by_torque": tally(rows, "torque", {f"<= {torque}": lambda v: v <= torque, f"> {torque}": lambda v: v > torque}),
+        "by_surface": tally(rows, "off_surface_mm", surface),
+        "by_cone": tally(rows, "in_cone", cone),
+        "by_torque": tally(rows, "torque", torques),
         "by_width": tally(rows, "width_mm", {"< 20 mm": lambda v: v < 20, ">= 20 mm": lambda v: v >= 20}),
-        "by_labels_tests": tally(rows, "passes", {"pass": lambda v: v, "fail": lambda v: not v}),
-        "narrow_by_labels_tests": tally([r for r in rows if r["width_mm"] < 20], "passes",
-                                        {"pass": lambda v: v, "fail": lambda v: not v}),
-        "narrow_by_cone": tally([r for r in rows if r["width_mm"] < 20], "in_cone",
-                                {"inside": lambda v: v, "outside": lambda v: not v}),
-        "narrow_by_torque": tally([r for r in rows if r["width_mm"] < 20], "torque",
-                                  {f"<= {torque}": lambda v: v <= torque, f"> {torque}": lambda v: v > torque}),
-        "narrow_by_surface": tally([r for r in rows if r["width_mm"] < 20], "off_surface_mm",
-                                   {"on (< 2 mm)": lambda v: v < 2, "off (>= 2 mm)": lambda v: v >= 2}),
+        "by_labels_tests": tally(rows, "passes", tests),
+        "narrow_by_labels_tests": tally(narrow, "passes", tests),
+        "narrow_by_cone": tally(narrow, "in_cone", cone),
+        "narrow_by_torque": tally(narrow, "torque", torques),
+        "narrow_by_surface": tally(narrow, "off_surface_mm", surface),
         "median_off_surface_mm": float(np.median([r["off_surface_mm"] for r in rows])),
         "median_angle_deg": float(np.median([r["angle_deg"] for r in rows])),
     }

@@ -68,18 +68,13 @@ def test_wrong_type_and_bad_value(tmp_path):
     p.write_text('[labels]\nmax_pairs = "many"\n')
     with pytest.raises(ConfigError, match="labels.max_pairs must be an integer"):
         load_config(p)
-    p.write_text("[labels]\nfriction = -1\n")
-    with pytest.raises(ConfigError, match="labels.friction must be positive"):
-        load_config(p)
-    p.write_text("[labels]\ntorque_ratio = -1\n")
-    with pytest.raises(ConfigError, match="labels.torque_ratio must be"):
-        load_config(p)
-    p.write_text("[detect]\nquality_weight = -0.5\n")
-    with pytest.raises(ConfigError, match="detect.quality_weight must be"):
-        load_config(p)
-    p.write_text("[train]\ngraded_positives = -1.0\n")
-    with pytest.raises(ConfigError, match="train.graded_positives must be"):
-        load_config(p)
+    for section, key, value, message in [("labels", "friction", -1, "must be positive"),
+                                         ("labels", "torque_ratio", -1, "must be"),
+                                         ("detect", "quality_weight", -0.5, "must be"),
+                                         ("train", "graded_positives", -1.0, "must be")]:
+        p.write_text(f"[{section}]\n{key} = {value}\n")
+        with pytest.raises(ConfigError, match=f"{section}.{key} {message}"):
+            load_config(p)
     p.write_text("[scene]\nhard_mismatch_angle = 10.0\n")  # below scene.mismatch_angle: an empty band
     with pytest.raises(ConfigError, match=r"scene.hard_mismatch_angle must lie in \(scene.mismatch_angle, 90\]"):
         load_config(p)

@@ -58,6 +58,14 @@ def test_results_json(full_run):
 HALF_SIZES = {"cube": np.array([0.02, 0.02, 0.02]), "block": np.array([0.015, 0.025, 0.03])}  # the boxes above
 
 
+def _gap(obj: dict, c) -> float:
+    """Distance (m, world) of world point c from the surface of the recorded box ``obj`` as posed and scaled."""
+    T, s = np.asarray(obj["pose"]), obj["scale"]
+    p = (np.linalg.inv(T) @ np.r_[c, 1.0])[:3] / s
+    q = np.abs(p) - HALF_SIZES[obj["name"]]
+    return s * abs(np.linalg.norm(np.maximum(q, 0)) + min(q.max(), 0))
+
+
 def test_each_attempt_records_the_objects_it_found(full_run):
     _, results = full_run
     on_surface = 0
@@ -71,12 +79,7 @@ def test_each_attempt_records_the_objects_it_found(full_run):
                 assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-4) and T[2, 3] > 0  # resting, above
             # a lifted grasp held an object: its contacts lie on one of the boxes as posed and scaled
             if a["success"]:
-                def gap(obj, c):  # distance (m, world) of world point c from the scaled box's surface
-                    T, s = np.asarray(obj["pose"]), obj["scale"]
-                    p = (np.linalg.inv(T) @ np.r_[c, 1.0])[:3] / s
-                    q = np.abs(p) - HALF_SIZES[obj["name"]]
-                    return s * abs(np.linalg.norm(np.maximum(q, 0)) + min(q.max(), 0))
-                best = min(max(gap(obj, c) for c in a["grasp"]["contacts"]) for obj in before)
+                best = min(max(_gap(obj, c) for c in a["grasp"]["contacts"]) for obj in before)
                 assert best < 0.004, best  # within about a voxel of the true surface
                 on_surface += 1
     assert on_surface >= 1

@@ -25,6 +25,17 @@ hand-fit numbers (:mod:`cpn_train.hand_fit`), ``hand_fit`` gives the AP of the
 share of free approaches alone and of the CPN's scores kept only where an
 approach is free, and ``by_negative_kind`` the share of each kind that has a
 free approach.
+
+``ranking`` says how well each ranking orders the pairs by how antipodal they
+truly are: the rank correlation (Spearman) with the pair's quality on the
+scene's ``tsdf_clean`` (:func:`cpn_train.pair_quality.clean_pair_quality`,
+the graded targets' quality) among the positives, and over each volume's 40
+best-ranked pairs (``detect.max_top_pairs``) their mean clean quality and
+their share of positives. The rankings: the CPN's score, the TSDF normals'
+quality (the antipodal baseline), their product (the ``cpn`` scorer's
+default ranking, ``detect.quality_weight = 1``), and for a model with a
+quality head its estimate and the score times it (``detect.quality_source =
+"network"``).
 """
 from __future__ import annotations
 
@@ -42,7 +53,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from cpn_data.config import load_config  # noqa: E402
 from cpn_data.grid import Grid  # noqa: E402
 from cpn_data.scene_labels import NEGATIVE_KINDS, negative_kinds  # noqa: E402
-from cpn_data.store import read_scene_volume, scene_object_names, scene_stats, scene_volume_keys  # noqa: E402
+from cpn_data.store import (read_clean_tsdf, read_scene_volume, scene_object_names, scene_stats,  # noqa: E402
+                             scene_volume_keys)
 from cpn_data.tsdf import gaussian_smooth  # noqa: E402
 from cpn_eval.detect import DEFAULT_CHECKPOINT  # noqa: E402
 from cpn_eval.volume import Sampler  # noqa: E402
@@ -50,9 +62,11 @@ from cpn_train.checkpoint import load_model  # noqa: E402
 from cpn_train.dataset import scene_files, split_scenes  # noqa: E402
 from cpn_train.hand_fit import HandFit  # noqa: E402
 from cpn_train.metrics import average_precision, balanced_resample  # noqa: E402
+from cpn_train.pair_quality import clean_pair_quality  # noqa: E402
 from cpn_train.symmetry import COUNTS, symmetric_scores  # noqa: E402
 
 CHUNK = 4096  # pairs per network call
+TOP = 40  # best-ranked pairs per volume in the ranking report (detect.max_top_pairs)
 
 
 def antipodal_scores(tsdf: np.ndarray, pairs: np.ndarray, cfg) -> np.ndarray:
@@ -67,12 +81,32 @@ def antipodal_scores(tsdf: np.ndarray, pairs: np.ndarray, cfg) -> np.ndarray:
 
 
 def cpn_scores(model, tsdf: np.ndarray, pairs: np.ndarray, fit: torch.Tensor | None = None,
-               symmetries: int = 1) -> np.ndarray:
+               symmetries: int = 1) -> tuple[np.ndarray, np.ndarray | None]:
     """(symmetries, P) CPN scores under each of the first ``symmetries`` of the grid's symmetries
-    (:mod:`cpn_train.symmetry`; their mean is the symmetry-averaged score); fit: the pairs' (P, 3)
-    hand-fit numbers, for a model with that input."""
-    return symmetric_scores(model, torch.from_numpy(tsdf), torch.from_numpy(pairs.astype(np.float32)),
-                            fit if model.cfg.hand_fit else None, symmetries, chunk=CHUNK, each=True).numpy()
+    (:mod:`cpn_train.symmetry`; their mean is the symmetry-averaged score), and the (P,) mean estimated
+    quality of a model with a quality head (else None); fit: the pairs' (P, 3) hand-fit numbers, for a
+    model with that input."""
+    out = symmetric_scores(model, torch.from_numpy(tsdf), torch.from_numpy(pairs.astype(np.float32)),
+                           fit if model.cfg.hand_fit else None, symmetries, chunk=CHUNK, each=True,
+                           quality=model.cfg.quality_head)
+    return (out[0].numpy(), out[1].numpy().mean(0)) if model.cfg.quality_head else (out.numpy(), None)
+
+
+def ranking_report(rankings: dict, clean: np.ndarray, labels: np.ndarray, volume: np.ndarray) -> dict:
+    """Per ranking (name -> (pairs,) values): Spearman correlation with the clean quality among the
+    positives, and the mean clean quality and positive share of each volume's TOP best-ranked pairs."""
+    from scipy.stats import spearmanr
+
+    pos = labels > 0
+    starts = np.flatnonzero(np.r_[True, volume[1:] != volume[:-1]])
+    bounds = list(zip(starts, np.r_[starts[1:], len(volume)]))  # each volume's pairs lie together
+    out = {}
+    for name, values in rankings.items():
+        top = np.concatenate([a + np.argsort(-values[a:b], kind="stable")[:TOP] for a, b in bounds])
+        out[name] = {"spearman_positives": round(float(spearmanr(values[pos], clean[pos])[0]), 4),
+                     f"top{TOP}_clean_quality": round(float(clean[top].mean()), 4),
+                     f"top{TOP}_positive_share": round(float(pos[top].mean()), 4)}
+    return out
 
 
 def summary(scores: np.ndarray, labels: np.ndarray, threshold: float) -> dict:
@@ -154,10 +188,11 @@ def main() -> None:
     files = scene_files(args.data)
     scenes = split_scenes(files, cfg.train.val_fraction)[1] if args.split == "val" else files
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
-    cpn, anti, labels, views, objects, kinds, free = [], [], [], [], [], [], []
+    cpn, anti, labels, views, objects, kinds, free, learned, clean, volume = [], [], [], [], [], [], [], [], [], []
     for path in scenes:
         num_objects = len(scene_object_names(path))
         label_stats = scene_stats(path).get("label_stats", {})
+        tsdf_clean = read_clean_tsdf(path)
         for n in scene_volume_keys(path):
             tsdf, pos, neg, g = read_scene_volume(path, n)
             grid = Grid(tuple(float(v) for v in g["origin"]), tuple(tsdf.shape), g["voxel_size"])
@@ -167,7 +202,11 @@ def main() -> None:
             labels.append(np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.uint8))
             fit = hand_fit(torch.from_numpy(tsdf), grid, torch.from_numpy(pairs.astype(np.float32))) \
                 if hand_fit is not None else None
-            cpn.append(cpn_scores(model, tsdf, pairs, fit, symmetries))
+            scores, quality = cpn_scores(model, tsdf, pairs, fit, symmetries)
+            cpn.append(scores)
+            learned.append(quality if quality is not None else np.zeros(0))
+            clean.append(clean_pair_quality(tsdf_clean, pairs, cfg.tsdf.smooth_kernel, cfg.tsdf.smooth_sigma2))
+            volume.append(np.full(len(pairs), len(volume)))
             free.append(fit[:, 0].numpy() if fit is not None else np.zeros(0))
             anti.append(antipodal_scores(tsdf, pairs, cfg))
             views.append(np.full(len(pairs), int(n)))
@@ -177,6 +216,10 @@ def main() -> None:
     views, objects, kinds = np.concatenate(views), np.concatenate(objects), np.concatenate(kinds)
     free = np.concatenate(free) if hand_fit is not None else None  # (pairs,) share of free approaches
     anti_threshold = 1 - math.atan(cfg.labels.friction) / (math.pi / 2)
+    rankings = {"cpn": cpn, "antipodal": anti, "cpn_times_antipodal": cpn * anti}
+    if model.cfg.quality_head:
+        learned = np.concatenate(learned)
+        rankings |= {"quality_head": learned, "cpn_times_quality_head": cpn * learned}
 
     def group(mask):
         return report(cpn[mask], anti[mask], labels[mask], anti_threshold)
@@ -188,7 +231,8 @@ def main() -> None:
               "by_views": {int(n): group(views == n) for n in np.unique(views)},
               "by_objects": {int(k): group(objects == k) for k in np.unique(objects)},
               "by_negative_kind": kind_report(cpn[kinds >= 0], anti[kinds >= 0], kinds[kinds >= 0],
-                                              None if free is None else free[kinds >= 0] > 0)}
+                                              None if free is None else free[kinds >= 0] > 0),
+              "ranking": ranking_report(rankings, np.concatenate(clean), labels, np.concatenate(volume))}
     if symmetries > 1:  # natural-balance AP of the scores under each symmetry alone, in SYMMETRIES' order
         result["by_symmetry"] = [round(average_precision(e, labels), 4) for e in each]
     if free is not None:  # the hand-fit numbers alone, and as a filter on the CPN's scores

@@ -194,6 +194,8 @@ class ModelConfig:
     hand_fit: int = 8  # > 0: the MLP also reads along how many of this many approaches the hand fits (cpn_train.hand_fit)
     antialias: bool = False  # blur each stride-2 block's input (cpn_train.model.Blur3D): scores that do not depend on
     # where an object lies on the strides' lattice
+    quality_head: bool = False  # a second output: the pair's antipodal quality on noise-free geometry, learned from
+    # the scenes' clean TSDF (train.quality_loss; detect.quality_source = "network" ranks by it)
 
     def __post_init__(self):
         widths = (self.stem,) * (self.stem > 0) + tuple(self.encoder) + tuple(self.decoder) + tuple(self.mlp)
@@ -238,6 +240,8 @@ class TrainConfig:
     # scores, times this, joins the loss (0: off)
     graded_positives: float = 1.0  # > 0: a positive pair's target is its antipodal quality on the scene's clean
     # TSDF to this power instead of 1 (0: the binary labels; cpn_train.pair_quality)
+    quality_loss: float = 0.0  # > 0 (needs model.quality_head): the BCE of the quality head against every drawn
+    # pair's antipodal quality on the scene's clean TSDF, times this, joins the loss (0: off)
     val_fraction: float = 0.1  # share of scenes held out for validation (split by scene, at least one)
     augment: bool = True  # random 90-degree turns about z (square xy grid) and x/y flips
     num_workers: int = 0  # DataLoader worker processes
@@ -246,7 +250,8 @@ class TrainConfig:
 
     def __post_init__(self):
         _positive(self, "train", "epochs", "batch_size", "lr", "lr_decay", "pairs_per_volume", "pos_weight")
-        _nonnegative(self, "train", "weight_decay", "num_workers", "seed", "consistency", "graded_positives")
+        _nonnegative(self, "train", "weight_decay", "num_workers", "seed", "consistency", "graded_positives",
+                     "quality_loss")
         if self.symmetry_views not in (1, 2):
             raise ConfigError(f"train.symmetry_views must be 1 or 2, got {self.symmetry_views!r}")
         if self.consistency > 0 and self.symmetry_views != 2:
@@ -281,6 +286,8 @@ class DetectConfig:
     #   pairs are picked (1 or more: they go only where too few others are left)
     quality_weight: float = 1.0  # the cpn scorer multiplies the network's score of a pair by its TSDF normals'
     #   antipodal quality to this power (0: the network alone; README, "Normal-quality ranking")
+    quality_source: str = "tsdf"  # that quality: "tsdf", from the input TSDF's normals; "network", the model's
+    #   quality head (model.quality_head), learned from noise-free geometry
     approaches: int = 32  # approach vectors per pair, spread over the arc not coming from below the table
     max_approach_z: float = 0.0  # approach vectors' z component at most this (0: none pointing up)
     table_clearance: float = 0.002  # grasp depth: the TCP moves back until the hand's lowest point is this far
@@ -307,6 +314,8 @@ class DetectConfig:
         _nonnegative(self, "detect", "ray_min", "min_pairs", "max_occupied", "min_poses",
                      "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius", "clearance",
                      "quality_penalty", "quality_weight")
+        if self.quality_source not in ("tsdf", "network"):
+            raise ConfigError(f"detect.quality_source must be 'tsdf' or 'network', got {self.quality_source!r}")
         if self.speckle_radius > 1:  # cpn_eval.unknown packs two counts of a neighbourhood into one float32
             raise ConfigError(f"detect.speckle_radius must be 0 or 1, got {self.speckle_radius!r}")
         if self.symmetries not in (1, 2, 4, 8):
@@ -421,6 +430,11 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
     detect: DetectConfig = field(default_factory=DetectConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self):
+        if self.train.quality_loss > 0 and not self.model.quality_head:
+            raise ConfigError(f"train.quality_loss ({self.train.quality_loss}) trains the quality head: it needs "
+                              f"model.quality_head = true")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -78,7 +78,9 @@ class RandomScorer:
 
 class CpnScorer:
     """The Contact-Point Network: sigmoid of ``CPN.forward(tsdf (1, 1, nx, ny, nz), pairs (1, P, 2, 3))``,
-    times the pairs' :func:`antipodal_quality` to the power ``detect.quality_weight`` (0: the network alone).
+    times the pairs' :func:`antipodal_quality` to the power ``detect.quality_weight`` (0: the network alone),
+    or with ``detect.quality_source = "network"`` times the model's own estimate of that quality (its
+    quality head, learned on noise-free geometry) to that power.
 
     checkpoint: a ``*.pt`` written by training (loaded with
     ``cpn_train.checkpoint.load_model``); device: where the model runs; cfg:
@@ -111,6 +113,10 @@ class CpnScorer:
         cfg = cfg if cfg is not None else load_config(None)
         self.symmetries = cfg.detect.symmetries
         self.quality_weight = cfg.detect.quality_weight
+        self.learned_quality = cfg.detect.quality_source == "network" and self.quality_weight > 0
+        if self.learned_quality and not self.model.cfg.quality_head:
+            raise InputError(f"{path}: detect.quality_source = 'network' needs a model with a quality head "
+                             f"(model.quality_head, trained with train.quality_loss); this one has none")
         self.hand_fit = None
         if self.model.cfg.hand_fit:
             from cpn_train.hand_fit import HandFit
@@ -146,6 +152,10 @@ class CpnScorer:
                 if contacts.grid is None:
                     raise ValueError("a model with the hand-fit input needs the contacts' grid")
                 fit = self.hand_fit(x, contacts.grid, pairs)  # (P, 3)
+            if self.learned_quality:
+                scores, quality = symmetric_scores(self.model, x, pairs, fit, self.symmetries, self._format,
+                                                   quality=True)
+                return (scores * quality.pow(self.quality_weight)).to(tsdf.device)
             scores = symmetric_scores(self.model, x, pairs, fit, self.symmetries, self._format).to(tsdf.device)
             if self.quality_weight > 0:
                 scores = scores * antipodal_quality(contacts).to(scores.device).pow(self.quality_weight)

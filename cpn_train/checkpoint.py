@@ -121,6 +121,20 @@ def add_inputs(weights: dict, cfg: ModelConfig, pair_geometry: bool, hand_fit: i
     return {**weights, "mlp.0.fc.weight": w}, cfg
 
 
+def add_quality_head(weights: dict, cfg: ModelConfig, quality_head: bool) -> tuple[dict, ModelConfig]:
+    """A checkpoint's weights and ModelConfig with the quality head a profile asks for.
+
+    When ``quality_head`` is asked for and the weights lack it, the new head
+    starts as a copy of the graspability head (``head.*`` to ``quality.*``),
+    so the estimated quality starts at the score and is trained from there;
+    the graspability logits do not change. Otherwise nothing changes.
+    """
+    if not quality_head or cfg.quality_head:
+        return weights, cfg
+    copied = {"quality.weight": weights["head.weight"].clone(), "quality.bias": weights["head.bias"].clone()}
+    return {**weights, **copied}, dataclasses.replace(cfg, quality_head=True)
+
+
 def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[CPN, dict]:
     """Rebuild the CPN of a checkpoint, in eval mode on ``device``.
 

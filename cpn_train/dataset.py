@@ -102,7 +102,8 @@ def draw_pairs(pos: np.ndarray, neg: np.ndarray, count: int, natural_fraction: f
 
 class SceneVolumes(Dataset):
     """Samples ``{"tsdf": (1, nx, ny, nz), "pairs": (P, 2, 3), "labels": (P,), "index": ()}``,
-    ``"targets": (P,)`` with ``graded`` > 0 (training draws only), and ``"hand_fit": (P, 3)`` when the
+    ``"targets": (P,)`` with ``graded`` > 0 and ``"quality": (P,)`` with ``quality`` (training draws
+    only), and ``"hand_fit": (P, 3)`` when the
     attribute ``hand_fit`` holds a :class:`cpn_train.hand_fit.HandFit` (computed on the volume as
     augmented, on the scene's grid).
 
@@ -113,20 +114,22 @@ class SceneVolumes(Dataset):
     volume must have, if given; graded: ``train.graded_positives`` (> 0: the
     targets are the labels with each positive's 1 replaced by its
     :func:`cpn_train.pair_quality.clean_pair_quality` to this power; smooth:
-    the detector's (kernel, sigma2) for it). Missing or corrupt files raise InputError
+    the detector's (kernel, sigma2) for it); quality: also give every drawn pair's
+    :func:`cpn_train.pair_quality.clean_pair_quality`, the target of the quality head
+    (``train.quality_loss``). Missing or corrupt files raise InputError
     naming the file when the dataset is built.
     """
 
     def __init__(self, files: list[Path], pairs_per_volume: int | None, augment: bool = False, seed: int = 0,
                  shape: tuple[int, int, int] | None = None, natural_fraction: float = 0.0, graded: float = 0.0,
-                 smooth: tuple[int, float] = (3, 0.7)):
+                 smooth: tuple[int, float] = (3, 0.7), quality: bool = False):
         self.files = [Path(f) for f in files]
         self.shape = tuple(shape) if shape is not None else None
         self.items = [(f, n) for f in self.files for n in scene_volume_keys(f)]
         self.pairs_per_volume = pairs_per_volume
         self.natural_fraction = natural_fraction
         self.augment = augment
-        self.graded, self.smooth = graded, smooth
+        self.graded, self.smooth, self.quality = graded, smooth, quality
         self.seed = seed
         self.epoch = 0
         self.hand_fit = None  # a HandFit, for a model with the hand-fit input
@@ -140,10 +143,11 @@ class SceneVolumes(Dataset):
 
     def __getitem__(self, idx: int) -> dict:
         path, n = self.items[idx]
-        graded = self.graded > 0 and self.pairs_per_volume is not None
+        training = self.pairs_per_volume is not None
+        graded, quality = training and self.graded > 0, training and self.quality
         try:
             volume, pos, neg, grid = read_scene_volume(path, n)
-            clean = read_clean_tsdf(path) if graded else None
+            clean = read_clean_tsdf(path) if graded or quality else None
         except OSError as exc:
             raise InputError(f"{path}: corrupt scene file, cannot read tsdf/{n} or tsdf_clean ({exc})") from None
         if self.shape is not None and volume.shape != self.shape:
@@ -157,11 +161,14 @@ class SceneVolumes(Dataset):
             labels = np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.float32)
         else:
             pairs, labels = draw_pairs(pos, neg, self.pairs_per_volume, self.natural_fraction, rng)
-        targets = None
-        if graded:  # before augmenting: the quality keeps
+        targets = clean_quality = None
+        if quality:  # before augmenting (the quality keeps), as the graded targets
+            clean_quality = clean_pair_quality(clean, pairs, *self.smooth)
+        if graded:
             positive = labels > 0.5
             targets = labels.copy()
-            targets[positive] = clean_pair_quality(clean, pairs[positive], *self.smooth) ** self.graded
+            q = clean_quality[positive] if quality else clean_pair_quality(clean, pairs[positive], *self.smooth)
+            targets[positive] = q ** self.graded
         if self.augment:
             square = volume.shape[0] == volume.shape[1]
             turns = int(rng.integers(4)) if square else 0
@@ -171,6 +178,8 @@ class SceneVolumes(Dataset):
                "labels": torch.from_numpy(labels), "index": idx}
         if targets is not None:
             out["targets"] = torch.from_numpy(targets)
+        if clean_quality is not None:
+            out["quality"] = torch.from_numpy(clean_quality)
         if self.hand_fit is not None:  # turns about z and x/y flips keep the table where it is
             g = Grid(tuple(float(v) for v in grid["origin"]), tuple(volume.shape), grid["voxel_size"])
             out["hand_fit"] = self.hand_fit(out["tsdf"][0], g, out["pairs"])

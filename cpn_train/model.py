@@ -14,6 +14,10 @@ contacts line up with the line between them, what the antipodal baseline
 ranks by. With ``hand_fit`` it also reads, per
 pair, whether the hand fits along the pair's approaches, numbers computed from
 the TSDF by :class:`cpn_train.hand_fit.HandFit` and given to :meth:`CPN.forward`.
+With ``quality_head`` a second linear head on the same MLP gives a second
+logit per pair: its sigmoid estimates the pair's antipodal quality on the
+noise-free geometry (``train.quality_loss``), so the graspability logit can
+keep the 0/1 labels while the quality ranks the pairs it calls graspable.
 
 Coordinates. A contact is a continuous voxel coordinate u of the input grid
 (DESIGN.md section 3: integer u is a voxel centre; index order (i, j, k) =
@@ -235,6 +239,7 @@ class CPN(nn.Module):
                   + HAND_FIT_FEATURES * (cfg.hand_fit > 0)] + list(cfg.mlp)
         self.mlp = nn.Sequential(*[MLPBlock(a, b, cfg.slope) for a, b in zip(widths[:-1], widths[1:])])
         self.head = nn.Linear(widths[-1], 1)
+        self.quality = nn.Linear(widths[-1], 1) if cfg.quality_head else None
 
     def encode(self, tsdf: torch.Tensor) -> list[torch.Tensor]:
         """tsdf: (B, 1, nx, ny, nz) -> the feature volumes read at contacts, coarse to fine.
@@ -247,10 +252,13 @@ class CPN(nn.Module):
         feats = self.decoder(self.encoder(tsdf))[-self.cfg.feature_levels:]
         return feats + [tsdf] if self.cfg.pair_normals else feats
 
-    def classify(self, feats: list[torch.Tensor], pairs: torch.Tensor,
-                 hand_fit: torch.Tensor | None = None) -> torch.Tensor:
+    def classify(self, feats: list[torch.Tensor], pairs: torch.Tensor, hand_fit: torch.Tensor | None = None,
+                 with_quality: bool = False):
         """feats from :meth:`encode`; pairs: (B, P, 2, 3) continuous voxel coordinates; hand_fit: (B, P, 3)
-        :class:`cpn_train.hand_fit.HandFit` numbers, needed exactly when ``cfg.hand_fit`` -> logits (B, P)."""
+        :class:`cpn_train.hand_fit.HandFit` numbers, needed exactly when ``cfg.hand_fit`` -> logits (B, P);
+        with ``with_quality`` (a model with ``cfg.quality_head``), (logits, quality logits), both (B, P)."""
+        if with_quality and self.quality is None:
+            raise ValueError("this model has no quality head (model.quality_head)")
         B = feats[0].shape[0]
         tsdf = feats[-1] if self.cfg.pair_normals else None
         feats = feats[:-1] if self.cfg.pair_normals else feats
@@ -274,15 +282,21 @@ class CPN(nn.Module):
         if hand_fit is not None:  # the same for both contact orders
             h = hand_fit.to(x.dtype)
             x, x_swap = torch.cat([x, h], -1), torch.cat([x_swap, h], -1)
-        logit = self.head(self.mlp(x))  # (B, P, 1)
+        heads = [self.head] + [self.quality] * with_quality
+        h = self.mlp(x)
+        out = [head(h) for head in heads]  # each (B, P, 1)
         if self.cfg.symmetric:
-            logit = 0.5 * (logit + self.head(self.mlp(x_swap)))
-        return logit.squeeze(-1).float()  # (B, P)
+            h_swap = self.mlp(x_swap)
+            out = [0.5 * (o + head(h_swap)) for o, head in zip(out, heads)]
+        out = [o.squeeze(-1).float() for o in out]  # each (B, P)
+        return tuple(out) if with_quality else out[0]
 
-    def forward(self, tsdf: torch.Tensor, pairs: torch.Tensor, hand_fit: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, tsdf: torch.Tensor, pairs: torch.Tensor, hand_fit: torch.Tensor | None = None,
+                with_quality: bool = False):
         """tsdf: (B, 1, nx, ny, nz) float; pairs: (B, P, 2, 3) continuous voxel coordinates; hand_fit: (B, P, 3)
-        when ``cfg.hand_fit`` (see :meth:`classify`) -> logits (B, P).
+        when ``cfg.hand_fit`` (see :meth:`classify`) -> logits (B, P), or (logits, quality logits) with
+        ``with_quality``.
 
-        sigmoid(logits) is the score of each pair.
+        sigmoid(logits) is the score of each pair; sigmoid(quality logits) its estimated antipodal quality.
         """
-        return self.classify(self.encode(tsdf), pairs, hand_fit)
+        return self.classify(self.encode(tsdf), pairs, hand_fit, with_quality)

@@ -74,9 +74,10 @@ def augment_batch(tsdf: torch.Tensor, pairs: torch.Tensor, which: torch.Tensor) 
 @torch.no_grad()
 def symmetric_scores(model, tsdf: torch.Tensor, pairs: torch.Tensor, hand_fit: torch.Tensor | None = None,
                      count: int = 1, memory_format=torch.contiguous_format, chunk: int | None = None,
-                     each: bool = False) -> torch.Tensor:
+                     each: bool = False, quality: bool = False):
     """(P,) mean of sigmoid(model(...)) over the first ``count`` of :data:`SYMMETRIES`; with ``each``, the
-    (count, P) scores under each symmetry instead.
+    (count, P) scores under each symmetry instead. With ``quality`` (a model with a quality head), the
+    pair: (scores, estimated qualities), the second the quality head's sigmoid, averaged the same way.
 
     model: a :class:`cpn_train.model.CPN`; tsdf: (nx, ny, nz) float32 on the
     model's device; pairs: (P, 2, 3) continuous voxel coordinates; hand_fit:
@@ -88,11 +89,14 @@ def symmetric_scores(model, tsdf: torch.Tensor, pairs: torch.Tensor, hand_fit: t
     if count not in COUNTS:
         raise ValueError(f"count must be one of {COUNTS}, got {count!r}")
     step = chunk or max(1, len(pairs))
-    scores = torch.zeros(count, len(pairs), device=tsdf.device)
+    out = torch.zeros(1 + quality, count, len(pairs), device=tsdf.device)  # scores (and qualities)
     for s, (turns, flip_x) in enumerate(SYMMETRIES[:count]):
         x, u = augment(tsdf, pairs, turns, flip_x, False)
         feats = model.encode(x[None, None].contiguous(memory_format=memory_format))
         for i in range(0, len(pairs), step):
             fit = None if hand_fit is None else hand_fit[None, i:i + step]
-            scores[s, i:i + step] = torch.sigmoid(model.classify(feats, u[None, i:i + step], fit)[0].float())
-    return scores if each else scores.mean(0)
+            logits = model.classify(feats, u[None, i:i + step], fit, with_quality=quality)
+            for k, logit in enumerate(logits if quality else (logits,)):
+                out[k, s, i:i + step] = torch.sigmoid(logit[0].float())
+    out = out if each else out.mean(1)
+    return (out[0], out[1]) if quality else out[0]

@@ -34,8 +34,8 @@ from cpn_data.config import Config, TsdfConfig, config_from_dict, settings_diff
 from cpn_data.errors import ConfigError, CpnError, InputError
 from cpn_data.objects import held_out_names
 from cpn_data.store import read_scene, scene_object_names
-from cpn_train.checkpoint import (add_inputs, load_checkpoint, load_weights, model_config, save_checkpoint,
-                                  unwrap)
+from cpn_train.checkpoint import (add_inputs, add_quality_head, load_checkpoint, load_weights, model_config,
+                                  save_checkpoint, unwrap)
 from cpn_train.dataset import SceneVolumes, scene_files, split_scenes
 from cpn_train.hand_fit import HandFit
 from cpn_train.metrics import json_safe, natural_and_balanced, plot_curves
@@ -119,7 +119,8 @@ def _hand_fit(batch: dict, device: torch.device) -> torch.Tensor | None:
 
 def step_loss(net, tsdf: torch.Tensor, pairs: torch.Tensor, labels: torch.Tensor, fit: torch.Tensor | None,
               pos_weight: torch.Tensor, which: torch.Tensor | None = None, consistency: float = 0.0,
-              amp_dtype=None) -> tuple[torch.Tensor, torch.Tensor]:
+              amp_dtype=None, quality: torch.Tensor | None = None,
+              quality_loss: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The loss of one training step and the (B, P) logits of the batch as given.
 
     tsdf: (B, 1, nx, ny, nz); pairs: (B, P, 2, 3) voxel coordinates; labels:
@@ -128,19 +129,28 @@ def step_loss(net, tsdf: torch.Tensor, pairs: torch.Tensor, labels: torch.Tensor
     time with sample b under ``SYMMETRIES[which[b]]`` (one forward pass over
     both views, ``train.symmetry_views`` = 2): the loss is the mean BCE of the
     two views, plus ``consistency`` times the mean squared difference of their
-    scores (sigmoids) for the same pairs.
+    scores (sigmoids) for the same pairs. With ``quality_loss`` > 0, ``quality`` (B, P) holds each pair's
+    antipodal quality on the clean TSDF and the BCE of the quality head against it, times ``quality_loss``,
+    joins the loss (``train.quality_loss``).
     """
     B = len(tsdf)
+    with_quality = quality_loss > 0
+    if with_quality and quality is None:
+        raise ValueError("step_loss: quality_loss needs the pairs' quality")
     if which is not None:
         tsdf2, pairs2 = augment_batch(tsdf, pairs, which)
         tsdf, pairs = torch.cat([tsdf, tsdf2]), torch.cat([pairs, pairs2])
         fit = None if fit is None else torch.cat([fit, fit])  # the hand-fit numbers keep under the symmetries
         labels = torch.cat([labels, labels])
+        quality = None if quality is None else torch.cat([quality, quality])
     elif consistency > 0:
         raise ValueError("step_loss: consistency needs a second view (which)")
     with torch.autocast(tsdf.device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
-        logits = net(tsdf, pairs, fit).float()  # (B or 2B, P)
+        out = net(tsdf, pairs, fit, with_quality=True) if with_quality else (net(tsdf, pairs, fit),)
+    logits = out[0].float()  # (B or 2B, P)
     loss = F.binary_cross_entropy_with_logits(logits, labels, pos_weight=pos_weight)
+    if with_quality:
+        loss = loss + quality_loss * F.binary_cross_entropy_with_logits(out[1].float(), quality)
     if consistency > 0:
         scores = torch.sigmoid(logits)
         loss = loss + consistency * (scores[:B] - scores[B:]).pow(2).mean()
@@ -194,8 +204,9 @@ def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
     stored["train"].setdefault("consistency", 0.0)  # ... and from before consistency had no such term
     stored["train"].setdefault("symmetry_views", 2 if stored["train"]["consistency"] > 0 else 1)  # it came with one
     stored["train"].setdefault("graded_positives", 0.0)  # ... and from before graded targets had binary ones
+    stored["train"].setdefault("quality_loss", 0.0)  # ... and from before the quality head
     stored["model"] = {"pair_geometry": False, "pair_normals": False, "hand_fit": 0, "antialias": False,  # ... read no extra inputs
-                       **stored["model"]}  # and did not blur
+                       "quality_head": False, **stored["model"]}  # and did not blur
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
                          ignore=RESUMABLE)
     if diff:
@@ -258,7 +269,8 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
         raise ConfigError(f"train.symmetry_views = {tc.symmetry_views} needs a grid square in x and y (its views are "
                           f"90-degree turns), the data's is {tsdf_cfg.shape[0]} x {tsdf_cfg.shape[1]}")
     train_set = SceneVolumes(train_files, tc.pairs_per_volume, tc.augment, tc.seed, tsdf_cfg.shape,
-                             tc.natural_fraction, tc.graded_positives, (cfg.tsdf.smooth_kernel, cfg.tsdf.smooth_sigma2))
+                             tc.natural_fraction, tc.graded_positives, (cfg.tsdf.smooth_kernel, cfg.tsdf.smooth_sigma2),
+                             quality=tc.quality_loss > 0)
     val_set = SceneVolumes(val_files or train_files, None, False, tc.seed, tsdf_cfg.shape)  # every pair
     leaked = [f for f in files if held_out_names(scene_object_names(f))]
     digest = data_digest(files)
@@ -282,6 +294,7 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
         if init is not None and not state:  # inputs the profile asks for and the model lacks
             weights, model_cfg = add_inputs(start_from["model"], model_cfg, cfg.model.pair_geometry, cfg.model.hand_fit,
                                             cfg.model.pair_normals)
+            weights, model_cfg = add_quality_head(weights, model_cfg, cfg.model.quality_head)
             start_from = {**start_from, "model": weights}
         torch.manual_seed(tc.seed)
         model = CPN(model_cfg).to(dev)
@@ -345,8 +358,9 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
                 labels = batch["labels"].to(dev, non_blocking=True)  # (B, P) 0/1
                 targets = batch["targets"].to(dev, non_blocking=True) if "targets" in batch else labels  # graded
                 which = other_symmetries(len(tsdf), views) if tc.symmetry_views == 2 else None
+                quality = batch["quality"].to(dev, non_blocking=True) if "quality" in batch else None
                 loss, logits = step_loss(net, tsdf, pairs, targets, _hand_fit(batch, dev), pos_weight, which,
-                                         tc.consistency, amp_dtype)
+                                         tc.consistency, amp_dtype, quality, tc.quality_loss)
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()
                 scaler.step(optimizer)

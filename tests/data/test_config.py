@@ -71,7 +71,9 @@ def test_wrong_type_and_bad_value(tmp_path):
     for section, key, value, message in [("labels", "friction", -1, "must be positive"),
                                          ("labels", "torque_ratio", -1, "must be"),
                                          ("detect", "quality_weight", -0.5, "must be"),
-                                         ("train", "graded_positives", -1.0, "must be")]:
+                                         ("train", "graded_positives", -1.0, "must be"),
+                                         ("train", "quality_loss", -1.0, "must be"),
+                                         ("detect", "quality_source", '"normals"', "must be 'tsdf' or 'network'")]:
         p.write_text(f"[{section}]\n{key} = {value}\n")
         with pytest.raises(ConfigError, match=f"{section}.{key} {message}"):
             load_config(p)

@@ -105,6 +105,41 @@ def test_cpn_scorer_multiplies_the_network_by_the_normals_quality(tmp_path):
     np.testing.assert_allclose(AntipodalScorer().score(c.tsdf, c).numpy(), quality, atol=1e-6)
 
 
+def test_cpn_scorer_can_rank_by_the_model_s_own_quality_head(tmp_path):
+    """detect.quality_source = "network": the score is the network's times its quality head's sigmoid to the
+    power quality_weight, not the TSDF normals' quality; a model without the head is refused, naming the file."""
+    import dataclasses
+
+    from cpn_data.config import load_config
+    from cpn_train.checkpoint import save_checkpoint
+    from cpn_train.model import CPN
+
+    torch.manual_seed(0)
+    small = ModelConfig(encoder=(4, 8), decoder=(8, 4), feature_levels=2, mlp=(16,), groups=2, hand_fit=0)
+    model = CPN(dataclasses.replace(small, quality_head=True)).eval()
+    save_checkpoint(tmp_path / "q.pt", model, TsdfConfig(), epoch=1, metrics={})
+    save_checkpoint(tmp_path / "plain.pt", CPN(small), TsdfConfig(), epoch=1, metrics={})
+    tsdf = torch.rand(16, 12, 10) * 2 - 1
+    c = _contacts(n1=[[-1, 0, 0]] * 4, n2=[[1, 0, 0]] * 4)  # the normals' quality is 1 for all four
+    c.u1, c.u2 = torch.rand(4, 3) * 9, torch.rand(4, 3) * 9
+    with torch.no_grad():
+        logits, q_logits = model(tsdf[None, None], torch.stack([c.u1, c.u2], 1)[None], with_quality=True)
+    cfg = load_config(None)
+    for weight in (1.0, 2.0):
+        learned = dataclasses.replace(cfg, detect=dataclasses.replace(cfg.detect, quality_source="network",
+                                                                      quality_weight=weight))
+        got = CpnScorer(tmp_path / "q.pt", cfg=learned).score(tsdf, c).numpy()
+        want = torch.sigmoid(logits[0]) * torch.sigmoid(q_logits[0]) ** weight
+        np.testing.assert_allclose(got, want.numpy(), atol=1e-5)
+        assert got.std() > 0  # the quality head, not the normals (equal for all four), tells them apart
+    # the default ranks by the TSDF normals even with a head: quality 1 leaves the network's score
+    np.testing.assert_allclose(CpnScorer(tmp_path / "q.pt").score(tsdf, c).numpy(),
+                               torch.sigmoid(logits[0]).numpy(), atol=1e-5)
+    with pytest.raises(InputError, match=r"plain\.pt: detect.quality_source = 'network' needs a model with a "
+                                         r"quality head"):
+        CpnScorer(tmp_path / "plain.pt", cfg=learned)
+
+
 def test_cpn_scorer_gives_a_hand_fit_model_its_numbers_on_the_contacts_grid(tmp_path):
     from cpn_data.config import load_config
     from cpn_data.grid import Grid

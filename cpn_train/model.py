@@ -283,11 +283,11 @@ class CPN(nn.Module):
             h = hand_fit.to(x.dtype)
             x, x_swap = torch.cat([x, h], -1), torch.cat([x_swap, h], -1)
         heads = [self.head] + [self.quality] * with_quality
-        h = self.mlp(x)
-        out = [head(h) for head in heads]  # each (B, P, 1)
+        hidden = self.mlp(x)
+        out = [head(hidden) for head in heads]  # each (B, P, 1)
         if self.cfg.symmetric:
-            h_swap = self.mlp(x_swap)
-            out = [0.5 * (o + head(h_swap)) for o, head in zip(out, heads)]
+            hidden_swap = self.mlp(x_swap)
+            out = [0.5 * (o + head(hidden_swap)) for o, head in zip(out, heads)]
         out = [o.squeeze(-1).float() for o in out]  # each (B, P)
         return tuple(out) if with_quality else out[0]
 

@@ -320,8 +320,9 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
             best = float(ts["best"]) if ts.get("best_metric") == BEST_METRIC else -float("inf")
             if metrics_path.exists():
                 rows = [r for r in _metric_rows(metrics_path) if r["epoch"] <= start]
-        net = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None) \
-            if dist.is_initialized() else model
+        unused = model_cfg.quality_head and tc.quality_loss == 0  # a quality head the loss does not train
+        net = DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None,
+                                      find_unused_parameters=unused) if dist.is_initialized() else model
 
         per_rank = max(1, tc.batch_size // world)
         sampler = DistributedSampler(train_set, num_replicas=world, rank=rank, shuffle=True, seed=tc.seed)

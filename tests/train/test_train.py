@@ -124,6 +124,22 @@ def test_torchrun_two_processes_gives_one_model_and_one_set_of_files(scenes, tin
     assert _rows(run)[-1]["val_loss"] == pytest.approx(_rows(single)[-1]["val_loss"], rel=1e-4)
 
 
+def test_torchrun_trains_a_model_whose_quality_head_the_loss_leaves_alone(scenes, tiny_toml, tmp_path):
+    """A model with a quality head and quality_loss = 0 (say, fine-tuning such a model with the default
+    profile): DDP must be told that the head gets no gradient, or the second step fails."""
+    tiny_toml.write_text(tiny_toml.read_text().replace("[model]", "[model]\nquality_head = true")
+                         + "graded_positives = 0.0\n")
+    run = tmp_path / "ddp"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(Path(__file__).with_name("ddp_worker.py")), str(scenes), str(run), str(tiny_toml)]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    ranks = [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["weights_sha256"] == ranks[1]["weights_sha256"]
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["config"]["model"]["quality_head"] is True
+
+
 def test_cli_train_and_its_errors(scenes, tiny_toml, tmp_path):
     runner = CliRunner()
     res = runner.invoke(app, ["train", "--data", str(scenes / "scenes"), "--run", str(tmp_path / "run"),

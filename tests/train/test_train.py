@@ -98,18 +98,23 @@ def test_train_writes_checkpoints_metrics_curves_and_resumes_exactly(scenes, tmp
     assert len(_rows(part)) == 2
 
 
+def _torchrun(scenes: Path, run: Path, toml: Path) -> list[dict]:
+    """Train with two processes under torchrun (tests/train/ddp_worker.py); each rank's summary."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(Path(__file__).with_name("ddp_worker.py")), str(scenes), str(run), str(toml)]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
+
+
 def test_torchrun_two_processes_gives_one_model_and_one_set_of_files(scenes, tiny_toml, tmp_path):
     # 0/1 targets: with graded ones the first Adam steps of this tiny run follow the float summation order,
     # which differs between a one-thread rank and a two-thread process (weights 1.8e-4 apart after 2 epochs,
     # against 1.4e-7 with 0/1 targets; either way each setting repeats bit for bit)
     tiny_toml.write_text(tiny_toml.read_text() + "graded_positives = 0.0\n")
     run = tmp_path / "ddp"
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")]))
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           str(Path(__file__).with_name("ddp_worker.py")), str(scenes), str(run), str(tiny_toml)]
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
-    assert res.returncode == 0, res.stderr[-3000:]
-    ranks = [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
+    ranks = _torchrun(scenes, run, tiny_toml)
     assert [s["rank"] for s in ranks] == [0, 1] and all(s["world_size"] == 2 for s in ranks)
     assert ranks[0]["weights_sha256"] == ranks[1]["weights_sha256"]  # identical weights on both ranks
     assert {p.name for p in (run / "checkpoints").iterdir()} == {"last.pt", "best.pt"}
@@ -130,12 +135,7 @@ def test_torchrun_trains_a_model_whose_quality_head_the_loss_leaves_alone(scenes
     tiny_toml.write_text(tiny_toml.read_text().replace("[model]", "[model]\nquality_head = true")
                          + "graded_positives = 0.0\n")
     run = tmp_path / "ddp"
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")]))
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           str(Path(__file__).with_name("ddp_worker.py")), str(scenes), str(run), str(tiny_toml)]
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
-    assert res.returncode == 0, res.stderr[-3000:]
-    ranks = [json.loads((run / f"rank{r}.json").read_text()) for r in (0, 1)]
+    ranks = _torchrun(scenes, run, tiny_toml)
     assert ranks[0]["weights_sha256"] == ranks[1]["weights_sha256"]
     assert load_checkpoint(run / "checkpoints" / "last.pt")["config"]["model"]["quality_head"] is True
 

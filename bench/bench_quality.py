@@ -192,7 +192,7 @@ def main() -> None:
     for path in scenes:
         num_objects = len(scene_object_names(path))
         label_stats = scene_stats(path).get("label_stats", {})
-        tsdf_clean = read_clean_tsdf(path)
+        scene_pairs = []  # of all the scene's volumes, for one smoothing of its tsdf_clean
         for n in scene_volume_keys(path):
             tsdf, pos, neg, g = read_scene_volume(path, n)
             grid = Grid(tuple(float(v) for v in g["origin"]), tuple(tsdf.shape), g["voxel_size"])
@@ -204,13 +204,16 @@ def main() -> None:
                 if hand_fit is not None else None
             scores, quality = cpn_scores(model, tsdf, pairs, fit, symmetries)
             cpn.append(scores)
-            learned.append(quality if quality is not None else np.zeros(0))
-            clean.append(clean_pair_quality(tsdf_clean, pairs, cfg.tsdf.smooth_kernel, cfg.tsdf.smooth_sigma2))
+            if quality is not None:
+                learned.append(quality)
+            scene_pairs.append(pairs)
             volume.append(np.full(len(pairs), len(volume)))
             free.append(fit[:, 0].numpy() if fit is not None else np.zeros(0))
             anti.append(antipodal_scores(tsdf, pairs, cfg))
             views.append(np.full(len(pairs), int(n)))
             objects.append(np.full(len(pairs), num_objects))
+        clean.append(clean_pair_quality(read_clean_tsdf(path), np.concatenate(scene_pairs), cfg.tsdf.smooth_kernel,
+                                        cfg.tsdf.smooth_sigma2))
     each = np.concatenate(cpn, axis=1)  # (symmetries, pairs)
     cpn, anti, labels = each.mean(0), np.concatenate(anti), np.concatenate(labels)
     views, objects, kinds = np.concatenate(views), np.concatenate(objects), np.concatenate(kinds)

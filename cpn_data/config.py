@@ -235,7 +235,7 @@ class TrainConfig:
     natural_fraction: float = 0.5  # share of each volume's pairs drawn from all its pairs at the data's class balance
     # (the rest half positive, half negative); 0 is the paper's balanced draw
     symmetry_views: int = 1  # 2: each volume is also scored under one more of the grid's symmetries, both views
-    # in the loss (README, "Consistency across the symmetries")
+    # in the loss (docs/training_log.md, "Consistency across the symmetries")
     consistency: float = 0.0  # > 0 (needs symmetry_views = 2): the mean squared difference of the two views'
     # scores, times this, joins the loss (0: off)
     graded_positives: float = 1.0  # > 0: a positive pair's target is its antipodal quality on the scene's clean

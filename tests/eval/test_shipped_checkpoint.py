@@ -22,13 +22,14 @@ def test_shipped_checkpoint_matches_default_profile():
     assert meta["tsdf_config"].truncation == cfg.tsdf.truncation
     # validation over every labelled pair of its held-out scenes, with the torque test in the labels: AP at the
     # data's own class balance (5.7 % positive, the hard mismatched negatives among the rest; chance is 0.06)
-    # and on a balanced resample: 0.742 and 0.975. Trained with graded positives (README, "Graded
-    # positives"), it ranks the positives by their quality and gives up a little AP on the 0/1 labels: the
+    # and on a balanced resample: 0.742 and 0.975. Trained with graded positives (docs/training_log.md,
+    # "Graded positives"), it ranks the positives by their quality and gives up a little AP on the 0/1 labels: the
     # default before it scored 0.758 and 0.977
     assert meta["metrics"]["val_ap"] > 0.735 and meta["metrics"]["val_balanced_ap"] > 0.97
 
 
-# the default before graded positives, trained on the 0/1 labels with the torque test (README: "The torque test")
+# the default before graded positives, trained on the 0/1 labels with the torque test
+# (docs/training_log.md: "The torque test")
 BEFORE_GRADED_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_before_graded.pt")
 
 
@@ -42,7 +43,7 @@ def test_checkpoint_before_graded_positives_matches_default_profile_and_learnt()
     assert min(s["across_x"]) > 0.9 and min(s["across_y_high"]) > 0.9 and min(s["across_x_8mm"]) > 0.85
 
 
-# the default before the torque test in the labels (README: "Pair normals and the hand fit together")
+# the default before the torque test in the labels (docs/training_log.md: "Pair normals and the hand fit together")
 BEFORE_TORQUE_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_before_torque.pt")
 
 
@@ -54,7 +55,7 @@ def test_checkpoint_before_the_torque_test_matches_default_profile():
     assert s["across_x"] > 0.9 and s["top_to_side"] < 0.1 and s["across_x_low"] < 0.1
 
 
-# the model with the hand-fit input and without the pair normals (README: "Hand fit, measured")
+# the model with the hand-fit input and without the pair normals (docs/training_log.md: "Hand fit, measured")
 HAND_FIT_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_hand_fit.pt")
 
 
@@ -66,7 +67,7 @@ def test_hand_fit_checkpoint_reads_the_hand_fit_and_learnt():
     assert meta["metrics"]["val_ap"] > 0.75
 
 
-# the default profile fine-tuned on scenes with the current labels (README: "Retrained on the current
+# the default profile fine-tuned on scenes with the current labels (docs/training_log.md: "Retrained on the current
 # labels"): not the default yet, since it scores the analytic cube's pair across y only 0.58 (0.69
 # averaged over the grid's 8 symmetries, under which the network is not exactly invariant)
 CURRENT_LABELS_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_current_labels.pt")
@@ -118,9 +119,9 @@ def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
 
 
 def test_default_checkpoint_learnt_the_cone_and_the_grasp_depth_in_every_orientation():
-    """Trained with hard mismatched negatives, the pair normals, the hand fit and the torque test (README,
-    "Hard mismatched negatives", "Pair normals and the hand fit together", "The torque test"): under the 8
-    turns and mirrors the pair 34 deg off the normals scored at most 0.015 and the low pair at most 0.007
+    """Trained with hard mismatched negatives, the pair normals, the hand fit and the torque test
+    (docs/training_log.md, "Hard mismatched negatives", "Pair normals and the hand fit together", "The torque
+    test"): under the 8 turns and mirrors the pair 34 deg off the normals scored at most 0.015 and the low pair at most 0.007
     (the default before the hard negatives: up to 0.72). Trained with graded positives, whose targets are
     the pairs' clean-TSDF quality, it scores the pairs across 0.95-0.98 (the one higher up 0.87-0.95) and the
     pair 8 mm up 0.84-0.93 (the default before it: 0.96-0.99 and 0.94-0.97; before the torque test 0.76-0.85,

@@ -261,6 +261,11 @@ def eval_clutter_cmd(
             typer.echo(line)
     typer.echo(f"GSR {s['gsr']}  DR {s['dr']}  ({s['attempts']} attempts, {s['rounds']} rounds, "
                f"{s['seconds_per_attempt']} s per attempt) -> {Path(out) / 'results.json'}")
+    if s["failed_items"] and not results["rounds"]:
+        failed = s["failed_items"]
+        typer.echo(f"error: all {len(failed)} item(s) failed, nothing was made (first: {next(iter(failed.values()))}; "
+                   f"every reason is in {Path(out) / 'results.json'})", err=True)
+        raise typer.Exit(1)
 
 
 def main() -> None:  # pragma: no cover

@@ -362,6 +362,8 @@ def evaluate(cfg, objects: str, out, scorer: str = "antipodal", checkpoint=None,
     specs = resolve_objects(cfg, objects)
     if not specs:
         raise InputError(f"--objects {objects}: no objects")
+    # an unknown scorer or a missing or broken checkpoint is one error now, not a failed record per round
+    make_scorer(scorer, checkpoint, "cpu", seed, cfg)
     if noise_on is None:
         noise_on = e.arm_noise if e.robot == "arm" else e.hand_noise
     if e.max_width < cfg.detect.ray_max:

@@ -136,3 +136,34 @@ def test_other_settings_into_the_same_out_are_refused(objects, full_run, tmp_pat
     evaluate(_cfg(rounds=1), str(objects), out, scorer="random", overwrite=True)
     assert [r["index"] for r in read_records(out / "rounds")] == [0]
     assert json.loads((out / "config.json").read_text())["scorer"] == "random"
+
+
+def test_cli_bad_scorer_or_checkpoint_is_one_error_before_any_round(objects, tmp_path):
+    base = ["eval-clutter", "--objects", str(objects), "--robot", "hand", "--rounds", "2"]
+    res = CliRunner().invoke(app, base + ["--out", str(tmp_path / "a"), "--scorer", "best"])
+    assert res.exit_code == 2 and "unknown scorer 'best'" in res.output and "Traceback" not in res.output
+    missing = tmp_path / "missing.pt"
+    res = CliRunner().invoke(app, base + ["--out", str(tmp_path / "b"), "--checkpoint", str(missing)])
+    assert res.exit_code == 2 and f"{missing}: checkpoint not found" in res.output
+    broken = tmp_path / "broken.pt"
+    broken.write_text("not a checkpoint")
+    res = CliRunner().invoke(app, base + ["--out", str(tmp_path / "c"), "--checkpoint", str(broken)])
+    assert res.exit_code == 2 and str(broken) in res.output and "Traceback" not in res.output
+    # refused before the out folder is made: no round was recorded as failed
+    assert not any((tmp_path / name).exists() for name in "abc")
+
+
+def test_cli_exits_1_when_every_round_failed(objects, tmp_path, monkeypatch):
+    from cpn_data.errors import InputError
+    from cpn_eval import clutter
+
+    def fail(*args, **kwargs):
+        raise InputError("the simulation would not start")
+
+    monkeypatch.setattr(clutter, "run_round", fail)
+    res = CliRunner().invoke(app, ["eval-clutter", "--objects", str(objects), "--out", str(tmp_path / "o"),
+                                   "--robot", "hand", "--scorer", "random", "--rounds", "2"])
+    assert res.exit_code == 1, res.output
+    assert "all 2 item(s) failed" in res.output and "the simulation would not start" in res.output
+    results = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert results["rounds"] == [] and len(results["summary"]["failed_items"]) == 2

@@ -99,8 +99,9 @@ def main() -> None:
             times.sort()
             rows.append({"cell": name, "robot": robot, "mode": mode, "objects": n, "scorer": scorer,
                          "noise": noisy, **{k: s[k] for k in ("gsr", "gsr_without_joint_limit", "dr", "attempts",
-                                                             "successes", "rounds", "no_grasp_rounds", "ends",
-                                                             "failures")},
+                                                             "successes", "removed", "rounds", "no_grasp_rounds",
+                                                             "ends", "failures")},
+                         "objects_placed": s["objects"],
                          "median_attempt_s": round(times[len(times) // 2], 2) if times else None,
                          "wall_s": round(time.perf_counter() - start, 1)})
             print(json.dumps(rows[-1]), file=sys.stderr)
@@ -119,10 +120,12 @@ def main() -> None:
               "failures | s / attempt (median) |")
         print("|---|---|---|---|---|---|---|---|---|---|---|---|")
         for r in rows:
-            pct = lambda v: "-" if v is None else f"{100 * v:.1f}"  # noqa: E731
+            # from the counts: the summary's ratios are rounded to 4 digits, and rounding those again can be off
+            pct = lambda a, b: "-" if not b else f"{100 * a / b:.1f}"  # noqa: E731
             fails = ", ".join(f"{k} {v}" for k, v in r["failures"].items()) or "-"
             print(f"| {r['robot']} | {r['mode']} | {r['objects']} | {r['scorer']} | {'on' if r['noise'] else 'off'} | "
-                  f"{r['rounds']} | {r['attempts']} | {pct(r['gsr'])} | {pct(r['dr'])} | {r['no_grasp_rounds']} | "
+                  f"{r['rounds']} | {r['attempts']} | {pct(r['successes'], r['attempts'])} | "
+                  f"{pct(r['removed'], r['objects_placed'])} | {r['no_grasp_rounds']} | "
                   f"{fails} | {r['median_attempt_s']} |")
         if versus:
             print("\n| cell | against | paired rounds | GSR difference, points (95 %) | DR difference, points (95 %) |")

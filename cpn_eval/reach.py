@@ -3,7 +3,7 @@
 The detector checks the hand against the TSDF and the known obstacles; it
 knows nothing of the arm behind the hand. With the arm, most failed attempts
 were arm links (wrist, forearm) striking a tray wall or the table on low side
-grasps (README "cpn eval-clutter"). For each grasp the arm might follow,
+grasps (docs/clutter_log.md, after "Fuller piles"). For each grasp the arm might follow,
 :func:`reach_check` moves the joints to the pre-grasp, then to the grasp,
 then to the lift, from the arm's current joints, with the controller's own
 law (damped least squares plus the null-space pull to mid-range, as Newton

@@ -42,13 +42,17 @@ def _config(path: Optional[Path], **settings) -> Config:
     return override(load_config(path), **settings)
 
 
+def _all_failed(count: int, where: str) -> None:
+    """Exit 1: a batch made nothing because every one of its ``count`` items failed (reasons in ``where``)."""
+    typer.echo(f"error: all {count} item(s) failed, nothing was made ({where})", err=True)
+    raise typer.Exit(1)
+
+
 def _print_summary(summary: dict, made: Optional[str] = None) -> None:
     """The summary JSON on stdout; exit 1 when a batch made nothing because every item failed."""
     typer.echo(json.dumps(summary, indent=1))
     if made is not None and summary["failed"] and not summary[made] and not summary["skipped"]:
-        typer.echo(f"error: all {len(summary['failed'])} item(s) failed, nothing was made (the reasons are in the "
-                   f"summary above and in {summary['out']}/summary.json)", err=True)
-        raise typer.Exit(1)
+        _all_failed(len(summary["failed"]), f"the reasons are in the summary above and in {summary['out']}/summary.json")
 
 
 @app.command("objects")
@@ -261,11 +265,9 @@ def eval_clutter_cmd(
             typer.echo(line)
     typer.echo(f"GSR {s['gsr']}  DR {s['dr']}  ({s['attempts']} attempts, {s['rounds']} rounds, "
                f"{s['seconds_per_attempt']} s per attempt) -> {Path(out) / 'results.json'}")
-    if s["failed_items"] and not results["rounds"]:
-        failed = s["failed_items"]
-        typer.echo(f"error: all {len(failed)} item(s) failed, nothing was made (first: {next(iter(failed.values()))}; "
-                   f"every reason is in {Path(out) / 'results.json'})", err=True)
-        raise typer.Exit(1)
+    failed = s["failed_items"]
+    if failed and not results["rounds"]:
+        _all_failed(len(failed), f"first: {next(iter(failed.values()))}; every reason is in {Path(out) / 'results.json'}")
 
 
 def main() -> None:  # pragma: no cover

@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+import zipfile
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from cpn_data.resources import PROJECT_ROOT
 from cpn_data.store import SceneData, write_scene
 from tests.eval.synthetic import cube_on_table, grid_for
 
-SOURCES = ("pyproject.toml", "README.md", "cli.py", "cpn_data", "cpn_train", "cpn_eval", "configs", "assets")
+SOURCES = ("pyproject.toml", "README.md", "LICENSE", "cli.py", "cpn_data", "cpn_train", "cpn_eval", "configs", "assets")
 
 
 def _run(args, cwd, env=None, timeout=120):
@@ -28,7 +29,9 @@ def _run(args, cwd, env=None, timeout=120):
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory):
     """(folder holding the installed packages, environment that sees only it)."""
-    pytest.importorskip("setuptools", reason="building the wheel without build isolation needs setuptools")
+    setuptools = pytest.importorskip("setuptools", reason="building the wheel without build isolation needs setuptools")
+    if int(setuptools.__version__.split(".")[0]) < 77:
+        pytest.skip("pyproject.toml's SPDX license needs setuptools 77 or newer to build without isolation")
     src, wheels, target = (tmp_path_factory.mktemp(n) for n in ("src", "wheels", "site"))
     for name in SOURCES:
         copy = shutil.copytree if (PROJECT_ROOT / name).is_dir() else shutil.copy2
@@ -38,6 +41,10 @@ def installed(tmp_path_factory):
     res = _run(pip + ["wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q", "-w", str(wheels), "."], src)
     assert res.returncode == 0, res.stderr
     wheel = next(wheels.glob("cpn-*.whl"))
+    with zipfile.ZipFile(wheel) as whl:
+        info = "-".join(wheel.name.split("-")[:2]) + ".dist-info"  # cpn-<version>.dist-info
+        assert "License-Expression: MIT" in whl.read(f"{info}/METADATA").decode()
+        assert f"{info}/licenses/LICENSE" in whl.namelist()
     res = _run(pip + ["install", "--no-deps", "--no-index", "-q", "--target", str(target), str(wheel)], wheels)
     assert res.returncode == 0, res.stderr
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"PYTHONPATH": str(target)}

@@ -103,7 +103,7 @@ def main() -> None:
                                                              "ends", "failures")},
                          "objects_placed": s["objects"],
                          "median_attempt_s": round(times[len(times) // 2], 2) if times else None,
-                         "wall_s": round(time.perf_counter() - start, 1)})
+                         "wall_s": round(time.perf_counter() - start, 1), "environments": res["environments"]})
             print(json.dumps(rows[-1]), file=sys.stderr)
     versus = []
     for r in rows:

@@ -5,7 +5,9 @@ paired only with round k of the same seed (its index is offset per folder),
 so the paired bootstrap of :func:`cpn_eval.eval_metrics.paired_difference`
 resamples whole rounds across all the seeds. Prints one JSON document: each
 cell's pooled summary and, for every ``--cell A --against B``, A's GSR and DR
-minus B's with 95 % intervals (fractions, not %).
+minus B's with 95 % intervals (fractions, not %), and how many of the paired
+rounds were made in the same environment (a warning on stderr when some were
+not: ``cpn_data.environment``).
 
     python bench/bench_pooled.py --out out_seed0 --out out_seed1 --out out_seed2 \\
         --cell hand_packed_5_cpn_clean --against hand_packed_5_antipodal_clean
@@ -55,8 +57,13 @@ def main() -> None:
         a, b = pooled(args.out, cell), pooled(base_outs, base)
         if not a or not b:
             ap.error(f"no finished rounds of {cell if not a else base} in the --out folders")
+        pair = paired_difference(a, b)
+        if pair["environments"]["different"]:
+            print(f"warning: {pair['environments']['different']} of the {pair['rounds']} paired rounds of {cell} "
+                  f"and {base} were made in different environments (other machine or package versions): "
+                  "they share their draws, not their settling", file=sys.stderr)
         result.append({"cell": cell, "against": base, "summary": summarize(a), "against_summary": summarize(b),
-                       **paired_difference(a, b)})
+                       **pair})
     print(json.dumps({"outs": [str(o) for o in args.out], "against_outs": [str(o) for o in base_outs],
                       "pairs": result}, indent=1))
 

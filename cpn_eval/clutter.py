@@ -19,9 +19,13 @@ Round k uses ``numpy.random.default_rng([seed, k])`` and is written to
 unfinished round and shards / workers give the same rounds. ``--single``
 puts each object alone, ``eval.single_trials`` times (``OUT/objects/``).
 ``OUT/results.json`` pools every finished record (DESIGN.md section 4).
+Every record names the environment it was made in
+(:func:`cpn_data.environment.fingerprint`): rounds repeat exactly only
+within one (same packages, same machine).
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import json
@@ -31,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cpn_data import camera, noise
+from cpn_data import camera, environment, noise
 from cpn_data.batch import Item, run_batch, shard_items, write_text_atomic
 from cpn_data.config import Config, settings_diff
 from cpn_data.errors import InputError
@@ -276,7 +280,8 @@ def run_round(job: EvalJob, index: int) -> dict:
     removed = sum(a["success"] for a in attempts)
     return {"index": index, "num_objects": n, "objects": placed, "removed": removed, "end": end,
             "objects_drawn": [s.name for s in specs], "left_out": info["removed"], "left": left,
-            "attempts": attempts, "seconds": round(time.perf_counter() - start, 2)}
+            "attempts": attempts, "seconds": round(time.perf_counter() - start, 2),
+            "environment": environment.fingerprint()}
 
 
 def run_single(job: EvalJob, index: int) -> dict:
@@ -299,7 +304,8 @@ def run_single(job: EvalJob, index: int) -> dict:
         trials.append(attempts[0] if attempts else {"success": False, "reason": end, "grasp": None})
     successes = sum(t["success"] for t in trials)
     return {"index": index, "object": spec.name, "trials": trials, "successes": successes,
-            "success_rate": round(successes / len(trials), 4), "seconds": round(time.perf_counter() - start, 2)}
+            "success_rate": round(successes / len(trials), 4), "seconds": round(time.perf_counter() - start, 2),
+            "environment": environment.fingerprint()}
 
 
 def _write_record(item: Item, job: EvalJob, folder: str, fn) -> dict:
@@ -404,6 +410,10 @@ def evaluate(cfg, objects: str, out, scorer: str = "antipodal", checkpoint=None,
     summary["seconds"] = round(elapsed, 1)
     summary["seconds_per_attempt"] = round(elapsed * workers / attempts, 2) if attempts else None
     summary["failed_items"] = {b["name"]: b["reason"] for b in batch if b["status"] == "failed"}
-    results = {"summary": summary, **extra, "rounds": records, "config": settings}
+    # where the records were made: fingerprint -> records ("unknown" for records from before fingerprints)
+    made_in = dict(collections.Counter(r.get("environment", "unknown") for r in records))
+    results = {"summary": summary, **extra, "rounds": records, "config": settings,
+               "environment": environment.describe() | {"fingerprint": environment.fingerprint()},
+               "environments": made_in}
     write_text_atomic(out / "results.json", json.dumps(results, indent=1))
     return results

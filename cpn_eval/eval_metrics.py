@@ -50,10 +50,16 @@ def paired_difference(a: list[dict], b: list[dict], samples: int = 2000, seed: i
     and pools each resample as :func:`summarize` does, so a hard scene stays
     hard for both sides. An interval that holds 0 means the rounds do not tell
     the two apart. A figure with no attempts (or objects) on either side is None.
+
+    ``environments`` counts the pairs whose two records name the same
+    environment (``same``), different ones (``different``: the pair shares
+    its draws but not its settling, :mod:`cpn_data.environment`) or not both
+    one (``unknown``, records from before fingerprints).
     """
     ia, ib = {int(r["index"]): r for r in a}, {int(r["index"]): r for r in b}
     common = sorted(set(ia) & set(ib))
-    out = {"rounds": len(common), "samples": samples}
+    out = {"rounds": len(common), "samples": samples, "environments": environment_pairs(
+        [ia[i].get("environment") for i in common], [ib[i].get("environment") for i in common])}
 
     def counts(rounds):  # (R, 4): successes, attempts, removed, objects per round
         return np.array([[sum(bool(x["success"]) for x in r["attempts"]), len(r["attempts"]),
@@ -70,6 +76,14 @@ def paired_difference(a: list[dict], b: list[dict], samples: int = 2000, seed: i
             d = (ca[pick, num].sum(1) / ca[pick, den].sum(1)) - (cb[pick, num].sum(1) / cb[pick, den].sum(1))
         lo, hi = np.nanpercentile(d, [2.5, 97.5])
         out[f"{name}_diff_95"] = [round(float(lo), 4), round(float(hi), 4)]
+    return out
+
+
+def environment_pairs(ea: list, eb: list) -> dict:
+    """{"same", "different", "unknown"}: counts of the pairs (ea[k], eb[k]) of environment fingerprints."""
+    out = {"same": 0, "different": 0, "unknown": 0}
+    for x, y in zip(ea, eb):
+        out["unknown" if x is None or y is None else "same" if x == y else "different"] += 1
     return out
 
 

@@ -51,6 +51,10 @@ def test_results_json(full_run):
         for a in r["attempts"]:
             assert set(a["grasp"]) >= {"position", "quaternion", "width", "score"}
             assert a["timing_ms"]["detect"] > 0 and a["reason"] in ("success", "slipped", "collision")
+    # every record names its environment, and results.json counts them and describes this one
+    fp = on_disk["environment"]["fingerprint"]
+    assert [r["environment"] for r in on_disk["rounds"]] == [fp, fp] and on_disk["environments"] == {fp: 2}
+    assert on_disk["environment"]["packages"]["pybullet"]
     assert (out / "png" / "round_000000_scene.png").is_file()
     assert list((out / "png").glob("round_000000_attempt_0*.png"))
 

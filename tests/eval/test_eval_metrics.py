@@ -92,6 +92,10 @@ def test_paired_difference_without_attempts_or_common_rounds():
     assert d["gsr_diff"] is None and d["gsr_diff_95"] is None and d["dr_diff"] == -0.6
     d = paired_difference([_round(0, 3, 1)], [_round(1, 3, 1)])
     assert d["rounds"] == 0 and d["gsr_diff"] is None and d["dr_diff"] is None
+    assert d["environments"] == {"same": 0, "different": 0, "unknown": 0}
+    # records from before fingerprints pair as unknown
+    assert paired_difference([_round(0, 3, 1)], [_round(0, 3, 1) | {"environment": "a" * 12}])["environments"] == \
+        {"same": 0, "different": 0, "unknown": 1}
 
 
 def test_pooled_seeds_pair_rounds_within_each_seed_only(tmp_path):
@@ -137,8 +141,8 @@ def test_pooled_baselines_from_other_folders(tmp_path, monkeypatch, capsys):
         for seed, (wins, losses) in enumerate(per_seed):
             out = tmp_path / f"{setting}{seed}"
             (out / "cpn" / "rounds").mkdir(parents=True)
-            for i in range(3):
-                r = _round(i, wins, losses)
+            for i in range(3):  # the old setting's seed 1 was run on another machine
+                r = _round(i, wins, losses) | {"environment": "b" * 12 if (setting, seed) == ("old", 1) else "a" * 12}
                 (out / "cpn" / "rounds" / f"round_{i:06d}.json").write_text(json.dumps(r))
             folders[setting, seed] = out
     argv = ["bench_pooled.py", "--out", str(folders["new", 0]), "--out", str(folders["new", 1]),
@@ -146,12 +150,17 @@ def test_pooled_baselines_from_other_folders(tmp_path, monkeypatch, capsys):
             "--cell", "cpn", "--against", "cpn"]
     monkeypatch.setattr(sys, "argv", argv)
     bench.main()
-    pair = json.loads(capsys.readouterr().out)["pairs"][0]
+    printed = capsys.readouterr()
+    pair = json.loads(printed.out)["pairs"][0]
     # new: 12/12 and 9/12; old: 6/12 and 9/12 -> GSR 21/24 against 15/24
     assert pair["rounds"] == 6 and abs(pair["gsr_diff"] - 6 / 24) < 1e-9
+    assert pair["environments"] == {"same": 3, "different": 3, "unknown": 0}
+    assert "warning: 3 of the 6 paired rounds of cpn and cpn were made in different environments" in printed.err
     monkeypatch.setattr(sys, "argv", argv[:5] + ["--cell", "cpn", "--against", "cpn"])
     bench.main()  # without --against-out the cell meets itself
-    assert json.loads(capsys.readouterr().out)["pairs"][0]["gsr_diff"] == 0
+    printed = capsys.readouterr()
+    pair = json.loads(printed.out)["pairs"][0]
+    assert pair["gsr_diff"] == 0 and pair["environments"]["same"] == 6 and "warning" not in printed.err
     monkeypatch.setattr(sys, "argv", argv[:7] + ["--cell", "cpn", "--against", "cpn"])
     with pytest.raises(SystemExit):
         bench.main()  # two --out folders, one --against-out

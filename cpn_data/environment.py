@@ -3,7 +3,7 @@
 Clutter rounds repeat exactly within one environment: a cell run twice on one
 machine gives the same grasps and outcomes round by round. They do not repeat
 across package versions, nor across machines with the same versions: pile
-rounds settle differently on another CPU (README "Results"). So two cells
+rounds settle differently on another machine (README "Results", "One environment"). So two cells
 compared round by round (:func:`cpn_eval.eval_metrics.paired_difference`)
 share their rounds' draws always, but their settling only when their
 records carry the same fingerprint.

@@ -96,7 +96,7 @@ def attempt_rows(records: list[dict], labels: Path) -> list[dict]:
                     best = dict(m, object=name)
             if best is not None:
                 rows.append(dict(best, round=r["index"], reason=a["reason"], success=bool(a["success"]),
-                                 score=a["grasp"].get("score")))
+                                 score=a["grasp"].get("score"), quality=a["grasp"].get("quality")))
     return rows
 
 
@@ -143,6 +143,7 @@ def main() -> None:
         "by_torque": tally(rows, "torque", torques),
         "by_width": tally(rows, "width_mm", {"< 20 mm": lambda v: v < 20, ">= 20 mm": lambda v: v >= 20}),
         "by_labels_tests": tally(rows, "passes", tests),
+        "by_quality": tally(rows, "quality", {"< 0.8": lambda v: v < 0.8, ">= 0.8": lambda v: v >= 0.8}),
         "narrow_by_labels_tests": tally(narrow, "passes", tests),
         "narrow_by_cone": tally(narrow, "in_cone", cone),
         "narrow_by_torque": tally(narrow, "torque", torques),

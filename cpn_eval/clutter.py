@@ -105,7 +105,13 @@ def fuse_views(cfg, world, K, extrinsics, size, add_noise: bool, rng) -> TSDFVol
 
 
 def _grasp_record(grasp) -> dict | None:
-    return None if grasp is None else grasp.to_dict()
+    """The grasps-JSON entry of the executed grasp, with its pair's normal quality (``quality``) beside."""
+    if grasp is None:
+        return None
+    record = grasp.to_dict()
+    if grasp.quality is not None:
+        record["quality"] = round(float(grasp.quality), 4)
+    return record
 
 
 def object_poses(world) -> list[dict]:

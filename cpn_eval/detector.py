@@ -63,7 +63,10 @@ class Grasp:
     the TCP, as :attr:`contact_points` gives them). free_points: hand
     collision points in free space; doubtful_points: in doubtful space;
     near_points: free or doubtful but within ``detect.clearance`` of blocked
-    space (a pose with none is clear).
+    space (a pose with none is clear). quality: the antipodal quality of the
+    pair's TSDF normals in [0, 1] (:func:`cpn_eval.scorers.antipodal_quality`:
+    1 - the larger normal angle off the contact line / 90 deg), whatever the
+    scorer; None where unknown (a grasp read from JSON).
     """
 
     position: np.ndarray
@@ -74,6 +77,7 @@ class Grasp:
     contacts: np.ndarray | None = None
     doubtful_points: int = 0
     near_points: int = 0
+    quality: float | None = None
 
     @property
     def pose(self) -> np.ndarray:
@@ -213,7 +217,7 @@ class GraspDetector:
         kept = nms(T[:, :3, 3], T[:, :3, :3], d.nms_radius, math.radians(d.nms_angle), d.max_grasps)
         quats = matrix_to_quat(T[kept, :3, :3]) if len(kept) else np.zeros((0, 4))
         grasps = [Grasp(T[i, :3, 3].copy(), q, float(p["width"][i]), float(p["score"][i]), int(p["free"][i]),
-                        p["contacts"][i].copy(), int(p["doubtful"][i]), int(p["near"][i]))
+                        p["contacts"][i].copy(), int(p["doubtful"][i]), int(p["near"][i]), float(p["quality"][i]))
                   for i, q in zip(kept, quats)]
         timings["nms"] = 1e3 * (time.perf_counter() - t)
         timings["total"] = 1e3 * (time.perf_counter() - start)
@@ -223,15 +227,15 @@ class GraspDetector:
     def _poses(self, volume: Volume, contacts: Contacts, scores: torch.Tensor, unknown: UnknownSpace,
                obstacles: Obstacles | None, counts: dict) -> dict:
         """Collision-free poses of the best pairs, as numpy arrays: T (M, 4, 4), width, score, free, doubtful and
-        near points, contacts (M, 2, 3), approach z. Fills ``counts`` (top_pairs, poses, deep_poses, free_poses,
-        kept_poses)."""
+        near points, contacts (M, 2, 3), approach z, quality (the pairs' normal quality). Fills ``counts``
+        (top_pairs, poses, deep_poses, free_poses, kept_poses)."""
         d = self.cfg.detect
         device = scores.device
         hand, depth_rule = self._hand(device)
         counts.update(top_pairs=0, poses=0, deep_poses=0, free_poses=0, kept_poses=0)
         out = {"T": np.zeros((0, 4, 4)), "width": np.zeros(0), "score": np.zeros(0), "free": np.zeros(0, np.int64),
                "doubtful": np.zeros(0, np.int64), "near": np.zeros(0, np.int64), "contacts": np.zeros((0, 2, 3)),
-               "a_z": np.zeros(0)}
+               "a_z": np.zeros(0), "quality": np.zeros(0)}
         if len(contacts) == 0:
             return out
 
@@ -239,15 +243,15 @@ class GraspDetector:
         # normals lie further off the contact line lose detect.quality_penalty of their score here
         k = min(_count(d.top_fraction, d.min_pairs, len(contacts)), max(d.max_top_pairs, d.min_pairs))
         rank = scores
+        quality = antipodal_quality(contacts).to(scores.device)
         gate_level = d.level_quality > 0 and contacts.level is not None
         if d.min_quality > 0 or gate_level:
-            quality = antipodal_quality(contacts).to(scores.device)
             fails = quality < d.min_quality
             if gate_level:
                 fails |= contacts.level.to(scores.device) & (quality < d.level_quality)
             rank = scores - d.quality_penalty * fails
         _, top = torch.topk(rank, k)
-        best = scores[top]
+        best, best_quality = scores[top], quality[top]
         p1, p2 = contacts.p1[top].double(), contacts.p2[top].double()
         width = torch.linalg.norm(p2 - p1, dim=-1)  # (K,)
         y = (p2 - p1) / width[:, None]
@@ -294,4 +298,4 @@ class GraspDetector:
         both = torch.stack([p1, p2], dim=1).cpu().numpy()  # (K, 2, 3)
         return {"T": T[order], "width": width.cpu().numpy()[pair][order], "score": score[order],
                 "free": free[order], "doubtful": doubtful[order], "near": near[order], "contacts": both[pair][order],
-                "a_z": a_z[order]}
+                "a_z": a_z[order], "quality": best_quality[pair].double().cpu().numpy()[order]}

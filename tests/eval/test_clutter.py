@@ -81,6 +81,7 @@ def test_each_attempt_records_the_objects_it_found(full_run):
                 T = np.asarray(obj["pose"])
                 assert obj["name"] in HALF_SIZES and 0.5 < obj["scale"] < 2  # eval.pile_scale about 1
                 assert np.allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-4) and T[2, 3] > 0  # resting, above
+            assert 0.0 <= a["grasp"]["quality"] <= 1.0  # the pair's normal quality, logged beside the grasp
             # a lifted grasp held an object: its contacts lie on one of the boxes as posed and scaled
             if a["success"]:
                 best = min(max(_gap(obj, c) for c in a["grasp"]["contacts"]) for obj in before)

@@ -121,6 +121,21 @@ def test_every_scorer_runs_the_same_pipeline(clutter, scorer):
         np.testing.assert_allclose(np.linalg.det(g.pose[:3, :3]), 1.0, atol=1e-6)
 
 
+def test_each_grasp_carries_its_pairs_normal_quality(clutter):
+    """Grasp.quality is the antipodal quality of the TSDF normals of the pair it came from, whatever the scorer."""
+    grasps, _, contacts, _ = GraspDetector(RandomScorer(3), CFG).detect(clutter)
+    quality = antipodal_quality(contacts).numpy()
+    ends = torch.stack([contacts.p1, contacts.p2], dim=1).numpy()  # (N, 2, 3)
+    assert len(grasps) > 5
+    for g in grasps:
+        pick = int(np.argmin(np.abs(ends - g.contacts[None]).sum(axis=(1, 2))))
+        assert g.quality == pytest.approx(float(quality[pick]), abs=1e-6)
+    assert len({round(g.quality, 3) for g in grasps}) > 1  # not one constant
+    # the antipodal scorer's score is that quality
+    for g in GraspDetector(AntipodalScorer(), CFG).detect(clutter).grasps:
+        assert g.quality == pytest.approx(g.score, abs=1e-6)
+
+
 def test_random_scorer_is_repeatable(clutter):
     a = GraspDetector(RandomScorer(7), CFG).detect(clutter).grasps
     b = GraspDetector(RandomScorer(7), CFG).detect(clutter).grasps

@@ -277,6 +277,8 @@ class DetectConfig:
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
     min_pairs: int = 32  # at least this many pairs go on, whatever the fraction ...
     max_top_pairs: int = 40  # ... and at most this many (each gets `approaches` poses to collision-check)
+    max_checked_pairs: int = 0  # when none of those pairs has a free pose, the next ones by score are checked,
+    #   as many again each time, until one has or this many pairs in all have been checked (0: off; README)
     symmetries: int = 1  # the CPN's score of a pair averaged over this many of the grid's 8 symmetries
     #   (1, 2, 4 or 8; cpn_train.symmetry): each costs one network pass
     min_quality: float = 0.0  # pairs whose TSDF normals' antipodal quality is below this lose quality_penalty
@@ -311,7 +313,7 @@ class DetectConfig:
     def __post_init__(self):
         _positive(self, "detect", "mc_step", "ray_steps", "ray_max", "top_fraction", "approaches", "max_top_pairs",
                   "collision_spacing", "pose_fraction", "nms_angle", "max_grasps", "doubt_distance")
-        _nonnegative(self, "detect", "ray_min", "min_pairs", "max_occupied", "min_poses",
+        _nonnegative(self, "detect", "ray_min", "min_pairs", "max_checked_pairs", "max_occupied", "min_poses",
                      "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius", "clearance",
                      "quality_penalty", "quality_weight")
         if self.quality_source not in ("tsdf", "network"):

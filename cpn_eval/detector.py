@@ -230,8 +230,7 @@ class GraspDetector:
         near points, contacts (M, 2, 3), approach z, quality (the pairs' normal quality). Fills ``counts``
         (top_pairs, poses, deep_poses, free_poses, kept_poses)."""
         d = self.cfg.detect
-        device = scores.device
-        hand, depth_rule = self._hand(device)
+        hand, _ = self._hand(scores.device)
         counts.update(top_pairs=0, poses=0, deep_poses=0, free_poses=0, kept_poses=0)
         out = {"T": np.zeros((0, 4, 4)), "width": np.zeros(0), "score": np.zeros(0), "free": np.zeros(0, np.int64),
                "doubtful": np.zeros(0, np.int64), "near": np.zeros(0, np.int64), "contacts": np.zeros((0, 2, 3)),
@@ -251,14 +250,59 @@ class GraspDetector:
                 fails |= contacts.level.to(scores.device) & (quality < d.level_quality)
             rank = scores - d.quality_penalty * fails
         _, top = torch.topk(rank, k)
+        lookup = OccupancyLookup(contacts.tsdf, volume.grid, unknown.speckle, unknown.doubtful, obstacles,
+                                 clearance=d.clearance)
+        checked = self._check(contacts, top, lookup, counts)
+        counts["top_pairs"] = k
+        # with detect.max_checked_pairs: while no pose is free, the next k pairs by rank are checked
+        limit = min(len(contacts), max(k, d.max_checked_pairs))
+        if len(checked["pair"]) == 0 and limit > k:
+            rest = rank.clone()
+            rest[top] = -math.inf
+            more = torch.argsort(rest, descending=True, stable=True)[:limit - k]
+            for start in range(0, len(more), k):
+                top = more[start:start + k]
+                checked = self._check(contacts, top, lookup, counts)
+                counts["top_pairs"] += len(top)
+                if len(checked["pair"]):
+                    break
+        T, pair, blocked, doubtful, near = (checked[key] for key in ("T", "pair", "blocked", "doubtful", "near"))
+        counts["free_poses"] = len(pair)
+        if len(pair) == 0:
+            return out
+
+        # keep the top share of the checked poses: clear ones first, then by fewest doubtful points, then score,
+        # then the more top-down
         best, best_quality = scores[top], quality[top]
+        p1, p2 = contacts.p1[top].double(), contacts.p2[top].double()
+        width = torch.linalg.norm(p2 - p1, dim=-1)  # (K,)
+        T = T.double().cpu().numpy()
+        doubtful, near = doubtful.cpu().numpy(), near.cpu().numpy()
+        free = len(hand) - blocked.cpu().numpy() - doubtful - near
+        score = best[pair].double().cpu().numpy()
+        a_z = T[:, 2, 2]
+        order = np.lexsort((a_z, -score, doubtful, near > 0))[:_count(d.pose_fraction, d.min_poses, counts["poses"])]
+        counts["kept_poses"] = len(order)
+        pair = pair.cpu().numpy()
+        both = torch.stack([p1, p2], dim=1).cpu().numpy()  # (K, 2, 3)
+        return {"T": T[order], "width": width.cpu().numpy()[pair][order], "score": score[order],
+                "free": free[order], "doubtful": doubtful[order], "near": near[order], "contacts": both[pair][order],
+                "a_z": a_z[order], "quality": best_quality[pair].double().cpu().numpy()[order]}
+
+    def _check(self, contacts: Contacts, top: torch.Tensor, lookup: OccupancyLookup, counts: dict) -> dict:
+        """The free poses of the pairs ``top`` (K,) indices into ``contacts``: T (M, 4, 4) float32 TCP poses,
+        pair (M,) into ``top``, and their blocked, doubtful and near hand points (M,). Adds the poses checked to
+        ``counts`` (poses, deep_poses)."""
+        d = self.cfg.detect
+        device = top.device
+        hand, depth_rule = self._hand(device)
         p1, p2 = contacts.p1[top].double(), contacts.p2[top].double()
         width = torch.linalg.norm(p2 - p1, dim=-1)  # (K,)
         y = (p2 - p1) / width[:, None]
 
         # approach vectors over the reachable arc, then the grasp depth (cpn_eval.poses)
         z = approach_arc(y, d.approaches, d.max_approach_z)  # (K, A, 3)
-        pair = torch.arange(k, device=device)[:, None].expand(z.shape[:2]).reshape(-1)  # (K * A,)
+        pair = torch.arange(len(top), device=device)[:, None].expand(z.shape[:2]).reshape(-1)  # (K * A,)
         z = z.reshape(-1, 3)
         up = z[:, 2] <= d.max_approach_z + 1e-9  # rounding at the arc's ends
         z, pair = z[up], pair[up]
@@ -273,29 +317,9 @@ class GraspDetector:
         T[:, 3, 3] = 1.0
 
         # collision check: hand points in blocked (and doubtful, and near) space
-        lookup = OccupancyLookup(contacts.tsdf, volume.grid, unknown.speckle, unknown.doubtful, obstacles,
-                                 clearance=d.clearance)
         blocked, doubtful, near = count_hand_points(lookup, hand, T, opening.float(), limit=d.max_occupied)
-        free_mask = blocked <= d.max_occupied
-        n_checked = len(pair)
-        counts.update(top_pairs=k, poses=n_checked, deep_poses=int((depth > 0).sum()))
-        T, pair, blocked, doubtful, near = (T[free_mask], pair[free_mask], blocked[free_mask], doubtful[free_mask],
-                                            near[free_mask])
-        counts["free_poses"] = len(pair)
-        if len(pair) == 0:
-            return out
-
-        # keep the top share of the checked poses: clear ones first, then by fewest doubtful points, then score,
-        # then the more top-down
-        T = T.double().cpu().numpy()
-        doubtful, near = doubtful.cpu().numpy(), near.cpu().numpy()
-        free = len(hand) - blocked.cpu().numpy() - doubtful - near
-        score = best[pair].double().cpu().numpy()
-        a_z = T[:, 2, 2]
-        order = np.lexsort((a_z, -score, doubtful, near > 0))[:_count(d.pose_fraction, d.min_poses, n_checked)]
-        counts["kept_poses"] = len(order)
-        pair = pair.cpu().numpy()
-        both = torch.stack([p1, p2], dim=1).cpu().numpy()  # (K, 2, 3)
-        return {"T": T[order], "width": width.cpu().numpy()[pair][order], "score": score[order],
-                "free": free[order], "doubtful": doubtful[order], "near": near[order], "contacts": both[pair][order],
-                "a_z": a_z[order], "quality": best_quality[pair].double().cpu().numpy()[order]}
+        free = blocked <= d.max_occupied
+        counts["poses"] += len(pair)
+        counts["deep_poses"] += int((depth > 0).sum())
+        return {"T": T[free], "pair": pair[free], "blocked": blocked[free], "doubtful": doubtful[free],
+                "near": near[free]}

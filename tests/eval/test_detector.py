@@ -340,3 +340,39 @@ def test_level_quality_sends_only_slanted_level_ray_pairs_last(clutter):
     soft = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, level_quality=q, quality_penalty=0.25))
     _, level, _ = detect(1.0, soft)  # level pairs lose a quarter of their score: the best of them still go on
     assert level.any() and not level.all()
+
+
+class _LeftFirst:
+    """Antipodal quality, plus 1 for the pairs left of x = 0.096 m: the cube there outranks every other pair."""
+
+    name = "left_first"
+
+    def score(self, tsdf, contacts):
+        return 0.5 * (antipodal_quality(contacts) + (contacts.p1[:, 0] < 0.096).float())
+
+
+def test_max_checked_pairs_goes_down_the_ranking_while_no_pose_is_free():
+    # two 4 cm cubes; a known obstacle hangs over the left one, so its pairs, ranked first, have no free pose
+    vol = tsdf_volume([box((0.04, 0.096, 0.02), (0.04, 0.04, 0.04)), box((0.15, 0.096, 0.02), (0.04, 0.04, 0.04))],
+                      GRID)
+    over_left = np.eye(4)
+    over_left[:3, 3] = (-0.05, 0.096, 0.2)
+    roof = [(over_left, np.array([0.135, 0.3, 0.155]))]  # x up to 0.085 m, z from 0.045 m
+    detector = lambda cfg: GraspDetector(_LeftFirst(), cfg)  # noqa: E731
+    deeper = lambda n: dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, max_checked_pairs=n))  # noqa
+
+    plain = detector(CFG).detect(vol, obstacles=roof)
+    left = int((plain.contacts.p1[:, 0] < 0.096).sum())
+    k = plain.counts["top_pairs"]
+    assert left > 3 * k and plain.counts["free_poses"] == 0 and plain.grasps == []
+    short = detector(deeper(2 * k)).detect(vol, obstacles=roof)  # not deep enough to leave the left cube
+    assert short.grasps == [] and short.counts["top_pairs"] == 2 * k and short.counts["poses"] > plain.counts["poses"]
+    found = detector(deeper(10 ** 6)).detect(vol, obstacles=roof)
+    assert found.grasps and all(g.position[0] > 0.096 for g in found.grasps)  # the right cube's
+    assert left < found.counts["top_pairs"] <= left + k < len(found.contacts)  # it stops at the first free pose
+    assert found.counts["free_poses"] > 0
+    # the default leaves detections with a free pose alone
+    free = GraspDetector(AntipodalScorer(), CFG).detect(vol)
+    same = GraspDetector(AntipodalScorer(), deeper(10 ** 6)).detect(vol)
+    assert [g.to_dict() for g in free.grasps] == [g.to_dict() for g in same.grasps]
+    assert free.counts == same.counts

@@ -3,8 +3,9 @@
 For each ``--out`` (a ``cpn eval-clutter`` OUT folder), the rounds that ended
 ``no_grasp``:
 
-- the objects left, each with its distance (m) from the edge of the
-  workspace footprint (:func:`cpn_eval.clutter_scene.workspace_bounds`: the
+- the objects left (in the rounds with an attempt: a round whose first
+  detector call found nothing recorded no poses), each with its distance (m)
+  from the edge of the workspace footprint (:func:`cpn_eval.clutter_scene.workspace_bounds`: the
   tray's inner floor for ``--robot arm``), from the poses recorded before the
   round's last attempt; beside them the same distance of every object before
   every attempt of the folder, the base rate;
@@ -57,7 +58,7 @@ def left_objects(records: list[dict], lo, hi) -> tuple[list[dict], list[float]]:
         for a in r["attempts"]:
             base += [edge_distance(np.asarray(o["pose"])[:3, 3], lo, hi) for o in a.get("objects_before", [])]
         if r["end"] != "no_grasp" or not r["attempts"]:
-            continue
+            continue  # a round with no attempt at all recorded no poses
         before = {o["name"]: o for o in r["attempts"][-1].get("objects_before", [])}
         for name in r["left"]:
             if name in before:
@@ -132,9 +133,12 @@ def main() -> None:
         lo, hi = clutter_scene.workspace_bounds(cfg)
         records = clutter.read_records(out / "rounds")
         rows, base = left_objects(records, lo, hi)
+        by_index = {r["index"]: r for r in records}
         edge = np.array([r["edge_m"] for r in rows])
         base = np.array(base)
-        entry = {"out": str(out), "rounds": len(records), "no_grasp_rounds": len({r["round"] for r in rows}),
+        ended = sorted(r["index"] for r in records if r["end"] == "no_grasp")
+        entry = {"out": str(out), "rounds": len(records), "no_grasp_rounds": len(ended),
+                 "without_attempts": sum(not by_index[i]["attempts"] for i in ended),
                  "objects_left": len(rows), "walls": cfg.eval.robot == "arm",
                  "left_edge_median_m": round(float(np.median(edge)), 4) if len(edge) else None,
                  "left_near_edge": int((edge < args.near).sum()),
@@ -143,8 +147,7 @@ def main() -> None:
                  "by_object": dict(collections.Counter(r["object"] for r in rows).most_common()),
                  "left": rows}
         traced = []
-        by_index = {r["index"]: r for r in records}
-        for index in sorted({r["round"] for r in rows})[:args.trace]:
+        for index in ended[:args.trace]:
             made = by_index[index].get("environment")
             if made != here:
                 print(f"warning: round {index} of {out} was made in environment {made}, this is {here}: "

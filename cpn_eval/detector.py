@@ -129,7 +129,8 @@ class Detection(NamedTuple):
 
     grasps: list of :class:`Grasp`, best first; timings_ms: each of PHASES
     and ``total`` (milliseconds); contacts: the sampled pairs; counts: pairs,
-    top_pairs (scored best, to approach selection), poses (approaches above
+    top_pairs (scored best, to approach selection; with ``detect.max_checked_pairs``
+    every pair whose poses were checked), poses (approaches above
     the table, collision-checked), deep_poses (of those, with a grasp depth),
     free_poses (within ``max_occupied``), kept_poses (to NMS), grasps,
     unknown / speckle / doubtful (voxels).

@@ -19,8 +19,9 @@ checked (``detect.min_pairs`` and ``detect.max_top_pairs`` raised to all),
 once with the tray's walls and once without them. Per round: the pairs within
 ``--radius`` of each object left, the hand poses checked, and how many are
 free with the walls and without. Free without the walls but not with them
-means the walls, not the detector's pairs, leave no grasp. Prints one JSON
-document.
+means the walls, not the detector's pairs, leave no grasp. ``--set
+detect.KEY=VALUE`` detects once more, with the walls, under other settings.
+Prints one JSON document.
 
     python bench/bench_no_grasp.py --out runs/eval/arm_pile_5_cpn_noisy --trace 10
 """
@@ -39,7 +40,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpn_data import environment  # noqa: E402
-from cpn_data.config import config_from_dict  # noqa: E402
+from cpn_data.config import Config, config_from_dict, override  # noqa: E402
 from cpn_data.objects import resolve_objects  # noqa: E402
 from cpn_eval import clutter, clutter_scene  # noqa: E402
 from cpn_eval.volume import Volume  # noqa: E402
@@ -68,8 +69,9 @@ def left_objects(records: list[dict], lo, hi) -> tuple[list[dict], list[float]]:
     return rows, base
 
 
-def trace_round(settings: dict, out: Path, index: int, radius: float) -> dict:
-    """Run round ``index`` of ``out`` again; detect on its last TSDF with every pair, with and without walls."""
+def trace_round(settings: dict, out: Path, index: int, radius: float, changes: dict | None = None) -> dict:
+    """Run round ``index`` of ``out`` again; detect on its last TSDF with every pair, with and without walls
+    (and, with ``changes``, {"detect.key": value}, once more with the walls and those settings)."""
     cfg = config_from_dict(settings["config"])
     specs = resolve_objects(cfg, settings["objects"])
     calls = []
@@ -108,6 +110,11 @@ def trace_round(settings: dict, out: Path, index: int, radius: float) -> dict:
     p1 = with_walls.contacts.p1.cpu().numpy()
     before = {o["name"]: np.asarray(o["pose"])[:3, 3] for o in record["attempts"][-1]["objects_before"]} \
         if record["attempts"] else {}
+    if changes:
+        changed = override(dataclasses.replace(cfg, detect=every), **changes)
+        other = clutter._detector(changed, settings["scorer"], settings["checkpoint"], "cpu", 0).detect(volume, walls)
+        row.update(changed_pairs=other.counts["pairs"], changed_free_with_walls=other.counts["free_poses"],
+                   changed_grasps=len(other.grasps))
     row.update(pairs=with_walls.counts["pairs"],
                pairs_near_left={n: int((np.linalg.norm(p1[:, :2] - before[n][:2], axis=1) < radius).sum())
                                 for n in record["left"] if n in before},
@@ -122,7 +129,20 @@ def main() -> None:
     ap.add_argument("--near", type=float, default=0.06, help="an object this close (m) to the edge counts as near it")
     ap.add_argument("--trace", type=int, default=0, help="run this many no_grasp rounds of each folder again")
     ap.add_argument("--radius", type=float, default=0.06, help="pairs within this (m, in x-y) of an object left")
+    ap.add_argument("--round", type=int, action="append", default=[], help="trace only this round (repeatable)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="with --trace: detect once more with this setting, e.g. detect.ray_min=0.004 (repeatable)")
     args = ap.parse_args()
+    changes = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key.startswith("detect."):
+            ap.error(f"--set {item}: give detect.KEY=VALUE")
+        try:
+            changes[key] = json.loads(value)
+            override(Config(), **{key: changes[key]})
+        except (ValueError, KeyError, AttributeError, TypeError) as err:
+            ap.error(f"--set {item}: {err}")
     here = environment.fingerprint()
     report = []
     for out in args.out:
@@ -147,12 +167,12 @@ def main() -> None:
                  "by_object": dict(collections.Counter(r["object"] for r in rows).most_common()),
                  "left": rows}
         traced = []
-        for index in ended[:args.trace]:
+        for index in [i for i in ended if not args.round or i in args.round][:args.trace]:
             made = by_index[index].get("environment")
             if made != here:
                 print(f"warning: round {index} of {out} was made in environment {made}, this is {here}: "
                       "it may not repeat", file=sys.stderr)
-            traced.append(trace_round(settings, out, index, args.radius))
+            traced.append(trace_round(settings, out, index, args.radius, changes))
             print(json.dumps(traced[-1]), file=sys.stderr)
         if traced:
             entry["traced"] = traced

@@ -19,7 +19,9 @@ checked (``detect.min_pairs`` and ``detect.max_top_pairs`` raised to all),
 once with the tray's walls and once without them. Per round: the pairs within
 ``--radius`` of each object left, the hand poses checked, and how many are
 free with the walls and without. Free without the walls but not with them
-means the walls, not the detector's pairs, leave no grasp. ``--set
+means the walls, not the detector's pairs, leave no grasp; ``traced_summary``
+counts the rounds free with the walls, free only without them, and free in
+neither. ``--set
 detect.KEY=VALUE`` detects once more, with the walls, under other settings.
 Prints one JSON document.
 
@@ -90,7 +92,8 @@ def trace_round(settings: dict, out: Path, index: int, radius: float, changes: d
 
     make = clutter.detector_for
     with tempfile.TemporaryDirectory() as tmp:
-        (Path(tmp) / "collision").symlink_to((out / "collision").resolve(), target_is_directory=True)
+        if (out / "collision").is_dir():  # the folder's collision shapes, not made again
+            (Path(tmp) / "collision").symlink_to((out / "collision").resolve(), target_is_directory=True)
         job = clutter.EvalJob(cfg, tuple(specs), tmp, settings["scorer"], settings["checkpoint"], "cpu",
                               bool(settings["noise"]), bool(settings["open_loop"]), int(settings["seed"]))
         clutter.detector_for = lambda j, i: Recording(make(j, i))
@@ -181,7 +184,7 @@ def main() -> None:
                 "repeated_no_grasp": len(done),
                 "free_with_walls": sum(t["free_with_walls"] > 0 for t in done),
                 "walls_only": sum(t["free_with_walls"] == 0 and t["free_without_walls"] > 0 for t in done),
-                "no_pairs_near_left": sum(all(v == 0 for v in t["pairs_near_left"].values()) for t in done)}
+                "none_free_without_walls": sum(t["free_without_walls"] == 0 for t in done)}
         report.append(entry)
     print(json.dumps(report, indent=1))
 

@@ -13,6 +13,7 @@ means 100 rounds do not tell the two apart.
     python bench/bench_eval.py --suite hand --rounds 40 --workers 2 [--objects procedural-test] [--markdown]
     python bench/bench_eval.py --suite arm --rounds 20 --workers 2
     python bench/bench_eval.py --suite table --num-objects 10 --only hand_pile --rounds 100   # fuller piles
+    python bench/bench_eval.py --suite table --only arm_pile --set detect.max_checked_pairs=0   # a setting changed
 
 Suites: ``hand`` (VGN protocol: pile and packed, 5 objects, cpn / antipodal /
 random, clean depth), ``hand-noise`` (the same with Kinect noise), ``arm``
@@ -31,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from cpn_data.config import load_config, override  # noqa: E402
+from cpn_data.config import load_config, override, parse_setting  # noqa: E402
 from cpn_data.errors import CpnError  # noqa: E402
 from cpn_eval.clutter import evaluate  # noqa: E402
 from cpn_eval.detect import DEFAULT_CHECKPOINT  # noqa: E402
@@ -69,6 +70,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
     ap.add_argument("--config", default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a setting over --config's, e.g. detect.max_checked_pairs=0 (repeatable)")
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_eval"))
     ap.add_argument("--num-objects", type=int, default=None, help="Objects per round in every cell instead of "
                     "the suite's own count (e.g. 10 for fuller piles)")
@@ -80,12 +83,17 @@ def main() -> None:
     if args.num_objects is not None and args.num_objects < 1:
         ap.error(f"--num-objects must be a positive integer, got {args.num_objects}")
 
+    try:
+        changes = dict(parse_setting(item) for item in args.set)
+    except CpnError as err:
+        ap.error(f"--set {err}")
+    base = override(load_config(args.config), **changes)
     rows, seen, records = [], set(), {}
     for suite in args.suite:
         for robot, mode, n, scorer, noisy in SUITES[suite]:
             n = args.num_objects or n
-            cfg = override(load_config(args.config), **{"eval.robot": robot, "eval.mode": mode,
-                                                        "eval.num_objects": [n], "eval.rounds": args.rounds})
+            cfg = override(base, **{"eval.robot": robot, "eval.mode": mode, "eval.num_objects": [n],
+                                    "eval.rounds": args.rounds})
             name = cell_name(robot, mode, n, scorer, noisy)
             if name in seen or (args.only and not any(o in name for o in args.only)):
                 continue  # a cell once, though --num-objects or two suites name it twice

@@ -42,7 +42,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cpn_data import environment  # noqa: E402
-from cpn_data.config import Config, config_from_dict, override  # noqa: E402
+from cpn_data.config import config_from_dict, override, parse_setting  # noqa: E402
+from cpn_data.errors import ConfigError  # noqa: E402
 from cpn_data.objects import resolve_objects  # noqa: E402
 from cpn_eval import clutter, clutter_scene  # noqa: E402
 from cpn_eval.volume import Volume  # noqa: E402
@@ -138,14 +139,13 @@ def main() -> None:
     args = ap.parse_args()
     changes = {}
     for item in args.set:
-        key, sep, value = item.partition("=")
-        if not sep or not key.startswith("detect."):
-            ap.error(f"--set {item}: give detect.KEY=VALUE")
         try:
-            changes[key] = json.loads(value)
-            override(Config(), **{key: changes[key]})
-        except (ValueError, KeyError, AttributeError, TypeError) as err:
-            ap.error(f"--set {item}: {err}")
+            key, value = parse_setting(item)
+        except ConfigError as err:
+            ap.error(f"--set {err}")
+        if not key.startswith("detect."):
+            ap.error(f"--set {item}: give detect.KEY=VALUE")
+        changes[key] = value
     here = environment.fingerprint()
     report = []
     for out in args.out:

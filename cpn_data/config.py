@@ -566,6 +566,30 @@ def settings_diff(stored: dict, current: dict, prefix: str = "", ignore: tuple[s
     return out
 
 
+def parse_setting(item: str) -> tuple[str, object]:
+    """One ``SECTION.KEY=VALUE`` of a command line (VALUE in TOML: ``0.004``, ``true``, ``"coacd"``,
+    ``[5, 10]``) as ``("SECTION.KEY", value)`` for :func:`override`.
+
+    Raises ConfigError naming the item when it is not of that form, names no
+    setting, or holds a value the setting cannot take.
+    """
+    key, sep, text = item.partition("=")
+    key = key.strip()
+    if not sep or key.count(".") != 1:
+        raise ConfigError(f"{item!r}: give SECTION.KEY=VALUE, e.g. detect.ray_min=0.004")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        raise ConfigError(f"{item!r}: {text.strip()!r} is not a TOML value (strings need quotes)") from None
+    try:
+        override(Config(), **{key: value})
+    except (KeyError, AttributeError):
+        raise ConfigError(f"{item!r}: no setting {key}") from None
+    except ConfigError as exc:
+        raise ConfigError(f"{item!r}: {exc}") from None
+    return key, value
+
+
 def override(cfg: Config, **settings) -> Config:
     """Return a copy of ``cfg`` with dotted settings replaced, skipping ``None`` values.
 

@@ -3,7 +3,7 @@ import re
 
 import pytest
 
-from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, Config, load_config, override
+from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, Config, load_config, override, parse_setting
 from cpn_data.errors import ConfigError
 
 
@@ -94,6 +94,23 @@ def test_override_wins_and_skips_none():
     new = override(cfg, **{"labels.max_pairs": 7, "labels.friction": None})
     assert new.labels.max_pairs == 7 and new.labels.friction == cfg.labels.friction
     assert cfg.labels.max_pairs != 7  # the original is untouched
+
+
+def test_parse_setting_reads_toml_values_and_names_the_bad_item():
+    assert parse_setting("detect.ray_min=0.004") == ("detect.ray_min", 0.004)
+    assert parse_setting(" detect.max_checked_pairs = 0") == ("detect.max_checked_pairs", 0)
+    assert parse_setting('scene.decomposition="coacd"') == ("scene.decomposition", "coacd")
+    assert parse_setting("eval.num_objects=[5, 10]") == ("eval.num_objects", [5, 10])
+    cfg = override(Config(), **dict([parse_setting("detect.ray_min=0.004")]))
+    assert cfg.detect.ray_min == 0.004 and cfg.detect.ray_max == Config().detect.ray_max
+    for item, message in [("detect.ray_min", "SECTION.KEY=VALUE"), ("ray_min=0.004", "SECTION.KEY=VALUE"),
+                          ("detect.nope=1", "no setting detect.nope"), ("nope.ray_min=1", "no setting nope.ray_min"),
+                          ("detect.ray_min=abc", "not a TOML value"),
+                          ("detect.max_checked_pairs=0.5", "must be an integer"),
+                          ("detect.ray_min=0.5", "ray_min < ray_max")]:
+        with pytest.raises(ConfigError, match=re.escape(message)) as err:
+            parse_setting(item)
+        assert repr(item) in str(err.value)
 
 
 def test_the_dataclass_defaults_are_the_default_profile():

@@ -277,7 +277,7 @@ class DetectConfig:
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
     min_pairs: int = 32  # at least this many pairs go on, whatever the fraction ...
     max_top_pairs: int = 40  # ... and at most this many (each gets `approaches` poses to collision-check)
-    max_checked_pairs: int = 0  # when none of those pairs has a free pose, the next ones by score are checked,
+    max_checked_pairs: int = 320  # when none of those pairs has a free pose, the next ones by score are checked,
     #   as many again each time, until one has or this many pairs in all have been checked (0: off; README)
     symmetries: int = 1  # the CPN's score of a pair averaged over this many of the grid's 8 symmetries
     #   (1, 2, 4 or 8; cpn_train.symmetry): each costs one network pass

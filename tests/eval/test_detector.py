@@ -361,7 +361,7 @@ def test_max_checked_pairs_goes_down_the_ranking_while_no_pose_is_free():
     detector = lambda cfg: GraspDetector(_LeftFirst(), cfg)  # noqa: E731
     deeper = lambda n: dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, max_checked_pairs=n))  # noqa
 
-    plain = detector(CFG).detect(vol, obstacles=roof)
+    plain = detector(deeper(0)).detect(vol, obstacles=roof)  # off: only the top k pairs
     left = int((plain.contacts.p1[:, 0] < 0.096).sum())
     k = plain.counts["top_pairs"]
     assert left > 3 * k and plain.counts["free_poses"] == 0 and plain.grasps == []
@@ -371,8 +371,11 @@ def test_max_checked_pairs_goes_down_the_ranking_while_no_pose_is_free():
     assert found.grasps and all(g.position[0] > 0.096 for g in found.grasps)  # the right cube's
     assert left < found.counts["top_pairs"] <= left + k < len(found.contacts)  # it stops at the first free pose
     assert found.counts["free_poses"] > 0
-    # the default leaves detections with a free pose alone
-    free = GraspDetector(AntipodalScorer(), CFG).detect(vol)
+    assert left + k <= CFG.detect.max_checked_pairs  # the default profile searches this deep
+    default = detector(CFG).detect(vol, obstacles=roof)
+    assert [g.to_dict() for g in default.grasps] == [g.to_dict() for g in found.grasps]
+    # a detection whose top pairs have a free pose is the same with the setting off
+    free = GraspDetector(AntipodalScorer(), deeper(0)).detect(vol)
     same = GraspDetector(AntipodalScorer(), deeper(10 ** 6)).detect(vol)
     assert [g.to_dict() for g in free.grasps] == [g.to_dict() for g in same.grasps]
     assert free.counts == same.counts

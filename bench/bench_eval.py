@@ -83,11 +83,11 @@ def main() -> None:
     if args.num_objects is not None and args.num_objects < 1:
         ap.error(f"--num-objects must be a positive integer, got {args.num_objects}")
 
+    base = load_config(args.config)
     try:
-        changes = dict(parse_setting(item) for item in args.set)
+        base = override(base, **dict(parse_setting(item) for item in args.set))
     except CpnError as err:
         ap.error(f"--set {err}")
-    base = override(load_config(args.config), **changes)
     rows, seen, records = [], set(), {}
     for suite in args.suite:
         for robot, mode, n, scorer, noisy in SUITES[suite]:

@@ -153,6 +153,10 @@ def main() -> None:
             sys.exit(f"error: --out {out}: no rounds/ folder or config.json (an eval-clutter OUT folder?)")
         settings = json.loads((out / "config.json").read_text())
         cfg = config_from_dict(settings["config"])
+        try:
+            override(cfg, **changes)  # checks across settings, on this folder's config, before any round reruns
+        except ConfigError as err:
+            ap.error(f"--set with --out {out}: {err}")
         lo, hi = clutter_scene.workspace_bounds(cfg)
         records = clutter.read_records(out / "rounds")
         rows, base = left_objects(records, lo, hi)

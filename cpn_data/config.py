@@ -571,20 +571,25 @@ def parse_setting(item: str) -> tuple[str, object]:
     ``[5, 10]``) as ``("SECTION.KEY", value)`` for :func:`override`.
 
     Raises ConfigError naming the item when it is not of that form, names no
-    setting, or holds a value the setting cannot take.
+    setting, or holds a value of the wrong type. Checks that need the other
+    settings (``ray_min < ray_max``) are :func:`override`'s, on the config it
+    is applied to.
     """
     key, sep, text = item.partition("=")
     key = key.strip()
-    if not sep or key.count(".") != 1:
+    section, _, name = key.partition(".")
+    if not sep or not name or "." in name:
         raise ConfigError(f"{item!r}: give SECTION.KEY=VALUE, e.g. detect.ray_min=0.004")
+    sections = typing.get_type_hints(Config)
+    hints = typing.get_type_hints(sections[section]) if section in sections else {}
+    if name not in hints:
+        raise ConfigError(f"{item!r}: no setting {key}")
     try:
         value = tomllib.loads(f"v = {text.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         raise ConfigError(f"{item!r}: {text.strip()!r} is not a TOML value (strings need quotes)") from None
     try:
-        override(Config(), **{key: value})
-    except (KeyError, AttributeError):
-        raise ConfigError(f"{item!r}: no setting {key}") from None
+        _coerce(value, hints[name], key)
     except ConfigError as exc:
         raise ConfigError(f"{item!r}: {exc}") from None
     return key, value

@@ -107,10 +107,15 @@ def test_parse_setting_reads_toml_values_and_names_the_bad_item():
                           ("detect.nope=1", "no setting detect.nope"), ("nope.ray_min=1", "no setting nope.ray_min"),
                           ("detect.ray_min=abc", "not a TOML value"),
                           ("detect.max_checked_pairs=0.5", "must be an integer"),
-                          ("detect.ray_min=0.5", "ray_min < ray_max")]:
+                          ("detect.approaches=true", "must be an integer")]:
         with pytest.raises(ConfigError, match=re.escape(message)) as err:
             parse_setting(item)
         assert repr(item) in str(err.value)
+    # a check across settings is the config's: ray_min 0.1 is fine beside a ray_max of 0.2, not beside 0.08
+    wide = override(Config(), **{"detect.ray_max": 0.2})
+    assert override(wide, **dict([parse_setting("detect.ray_min=0.1")])).detect.ray_min == 0.1
+    with pytest.raises(ConfigError, match=re.escape("ray_min < ray_max")):
+        override(Config(), **dict([parse_setting("detect.ray_min=0.1")]))
 
 
 def test_the_dataclass_defaults_are_the_default_profile():

@@ -1,4 +1,5 @@
 """Config loading and validation."""
+import dataclasses
 import re
 
 import pytest
@@ -7,7 +8,8 @@ from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, Config, load_config, o
 from cpn_data.errors import ConfigError
 
 
-@pytest.mark.parametrize("name", ["default.toml", "paper.toml", "wrist_views.toml", "stress.toml"])
+@pytest.mark.parametrize("name", ["default.toml", "paper.toml", "wrist_views.toml", "stress.toml",
+                                  "thin_objects.toml"])
 def test_profiles_load(name):
     cfg = load_config(PROJECT_ROOT / "configs" / name)
     assert cfg.tsdf.shape == (128, 128, 96)
@@ -34,6 +36,12 @@ def test_stress_profile_grips_procedural_objects_at_the_labels_friction():
     assert cfg.scene.density == 5 * default.scene.density and cfg.scene.min_mass == 0.1
     assert cfg.eval.pile_scale == (1.3, 1.6) and cfg.eval.packed_scale == default.eval.packed_scale
     assert cfg.detect == default.detect and cfg.model == default.model
+
+
+def test_thin_objects_profile_changes_only_the_ray_start_and_the_lowest_contact():
+    cfg, default = load_config(PROJECT_ROOT / "configs" / "thin_objects.toml"), load_config(DEFAULT_CONFIG)
+    assert cfg.detect == dataclasses.replace(default.detect, ray_min=0.004, min_contact_z=0.004)
+    assert dataclasses.replace(cfg, detect=default.detect) == default
 
 
 def test_unknown_key_names_file_and_key(tmp_path):

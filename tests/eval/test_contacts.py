@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 import torch
 
-from cpn_data.config import Config
+from cpn_data.config import PROJECT_ROOT, Config, load_config
 from cpn_eval.contacts import sample_contacts
-from tests.eval.synthetic import box_sd, cube_on_table, grid_for, tsdf_volume
+from tests.eval.synthetic import box, box_sd, cube_on_table, grid_for, tsdf_volume
 
 GRID = grid_for((64, 64, 48))  # 0.192 x 0.192 x 0.144 m at 3 mm, table top at z = 0
 CENTRE = (0.096, 0.096)
@@ -33,6 +33,23 @@ def test_pairs_cross_the_cube(cube_contacts):
     assert side.sum() >= 8
     np.testing.assert_allclose(width[side], 0.04, atol=0.002)
     np.testing.assert_allclose((n1 * n2).sum(axis=1)[side], -1.0, atol=0.02)
+
+
+def test_thin_objects_profile_reaches_a_stick_the_default_misses():
+    """A 9 mm stick lying flat (README "Thin objects"): its width is under the paper's 1 cm ray start, so the
+    default finds no pair on it; configs/thin_objects.toml (4 mm) pairs its long sides across its width."""
+    size = (0.009, 0.04, 0.009)
+    centre = (CENTRE[0], CENTRE[1], size[2] / 2)
+    volume = tsdf_volume([box(centre, size)], GRID)
+    assert len(sample_contacts(volume, Config())) == 0
+    c = sample_contacts(volume, load_config(PROJECT_ROOT / "configs" / "thin_objects.toml"))
+    p1, p2, n1 = (t.numpy() for t in (c.p1, c.p2, c.n1))
+    for p in (p1, p2):
+        assert np.abs(box_sd(p, centre, size)).max() < 0.003
+    across = np.abs(n1[:, 0]) > 0.9
+    assert across.sum() >= 10
+    np.testing.assert_allclose(np.linalg.norm(p2 - p1, axis=1)[across], size[0], atol=0.0015)
+    assert p1[:, 2].min() >= 0.004
 
 
 def test_world_and_voxel_coordinates_agree(cube_contacts):

@@ -263,8 +263,10 @@ def eval_clutter_cmd(
     if "by_count" in results:
         for line in table(s, results["by_count"]):
             typer.echo(line)
-    typer.echo(f"GSR {s['gsr']}  DR {s['dr']}  ({s['attempts']} attempts, {s['rounds']} rounds, "
-               f"{s['seconds_per_attempt']} s per attempt) -> {Path(out) / 'results.json'}")
+    pace = (f"{s['seconds_per_attempt']} s per attempt" if s["seconds_per_attempt"] is not None
+            else "no new attempt in this run")
+    typer.echo(f"GSR {s['gsr']}  DR {s['dr']}  ({s['attempts']} attempts, {s['rounds']} rounds, {pace}) "
+               f"-> {Path(out) / 'results.json'}")
     failed = s["failed_items"]
     if failed and not results["rounds"]:
         _all_failed(len(failed), f"first: {next(iter(failed.values()))}; every reason is in {Path(out) / 'results.json'}")

@@ -115,6 +115,11 @@ def test_cli_prints_the_table(objects, tmp_path):
     assert "GSR" in res.output and "all" in res.output
     results = json.loads((tmp_path / "o" / "results.json").read_text())
     assert results["config"]["scorer"] == "random" and results["summary"]["rounds"] == 1
+    again = CliRunner().invoke(app, ["eval-clutter", "--objects", str(objects), "--out", str(tmp_path / "o"),
+                                     "--robot", "hand", "--scorer", "random", "--rounds", "1", "--num-objects", "1",
+                                     "--config", str(cfg_file)])  # resumed: nothing new to time
+    assert again.exit_code == 0, again.output
+    assert "no new attempt in this run" in again.output and "None" not in again.output
 
 
 def test_cli_bad_option_is_one_line(objects, tmp_path):

@@ -83,7 +83,10 @@ def main() -> None:
     if args.num_objects is not None and args.num_objects < 1:
         ap.error(f"--num-objects must be a positive integer, got {args.num_objects}")
 
-    base = load_config(args.config)
+    try:
+        base = load_config(args.config)
+    except CpnError as err:
+        ap.error(f"--config {err}")
     try:
         base = override(base, **dict(parse_setting(item) for item in args.set))
     except CpnError as err:

@@ -273,6 +273,9 @@ class DetectConfig:
     #   contacts so low that even the deepest grasp depth leaves the fingertips on the table
     ray_steps: int = 50  # samples along the inverse normal
     ray_min: float = 0.01  # search start (m) along the inverse normal; the paper's code starts at 0.01
+    thin_height: float = 0.0  # surface vertices below this world height (m) search from thin_ray_min instead:
+    #   thin objects lying on the table (sticks, pencils) under 1 cm across (0: off; README, "Thin objects")
+    thin_ray_min: float = 0.004  # their search start (m)
     ray_max: float = 0.08  # search end (m): the gripper's max width
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
     min_pairs: int = 32  # at least this many pairs go on, whatever the fraction ...
@@ -313,7 +316,7 @@ class DetectConfig:
     def __post_init__(self):
         _positive(self, "detect", "mc_step", "ray_steps", "ray_max", "top_fraction", "approaches", "max_top_pairs",
                   "collision_spacing", "pose_fraction", "nms_angle", "max_grasps", "doubt_distance")
-        _nonnegative(self, "detect", "ray_min", "min_pairs", "max_checked_pairs", "max_occupied", "min_poses",
+        _nonnegative(self, "detect", "ray_min", "thin_height", "thin_ray_min", "min_pairs", "max_checked_pairs", "max_occupied", "min_poses",
                      "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius", "clearance",
                      "quality_penalty", "quality_weight")
         if self.quality_source not in ("tsdf", "network"):
@@ -328,6 +331,8 @@ class DetectConfig:
         if self.ray_steps < 2 or not self.ray_min < self.ray_max:
             raise ConfigError(f"detect: need ray_steps >= 2 and ray_min < ray_max, got {self.ray_steps}, "
                               f"{self.ray_min}, {self.ray_max}")
+        if self.thin_height > 0 and not self.thin_ray_min < self.ray_max:
+            raise ConfigError(f"detect: need thin_ray_min < ray_max, got {self.thin_ray_min}, {self.ray_max}")
         for name in ("top_fraction", "pose_fraction"):
             if getattr(self, name) > 1:
                 raise ConfigError(f"detect.{name} must be in (0, 1], got {getattr(self, name)!r}")

@@ -8,8 +8,9 @@ is the smoothed TSDF's gradient there (central differences, one voxel either
 side, read trilinearly); the opposite contact p2 is the first point along -n1
 where the smoothed TSDF turns from negative (inside) to positive (free), searched
 at ``detect.ray_steps`` samples between ``detect.ray_min`` and
-``detect.ray_max`` and interpolated linearly between the two samples that
-bracket the crossing. A ray that starts outside (the first sample is not
+``detect.ray_max`` (from ``detect.thin_ray_min`` for vertices below
+``detect.thin_height``, where that is set: thin objects lying on the table)
+and interpolated linearly between the two samples that bracket the crossing. A ray that starts outside (the first sample is not
 negative) or never reaches free space within ``ray_max`` is dropped, so every
 pair is at most the gripper's maximum width wide. A vertex below
 ``detect.low_height`` whose normal is 10 to 60 degrees from level casts a
@@ -191,16 +192,21 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
         level, _ = _unit(n1[low] * n1.new_tensor([1.0, 1.0, 0.0]))
         u1, n1, ray = torch.cat([u1, u1[low]]), torch.cat([n1, n1[low]]), torch.cat([ray, level])
         level_ray = torch.cat([level_ray, torch.ones(int(low.sum()), dtype=torch.bool, device=device)])
-    s = torch.linspace(d.ray_min, d.ray_max, d.ray_steps, device=device) / vs  # (S,) voxels along the ray
-    rays = u1[:, None, :] - ray[:, None, :] * s[None, :, None]  # (N, S, 3)
+    s = torch.linspace(d.ray_min, d.ray_max, d.ray_steps, device=device).expand(len(u1), -1) / vs  # (N, S) voxels
+    if d.thin_height > 0:  # vertices of thin objects lying on the table search from thin_ray_min
+        thin = grid.origin[2] + (u1[:, 2] + 0.5) * vs < d.thin_height
+        s = torch.where(thin[:, None], torch.linspace(d.thin_ray_min, d.ray_max, d.ray_steps, device=device) / vs, s)
+    rays = u1[:, None, :] - ray[:, None, :] * s[:, :, None]  # (N, S, 3)
     val = sample(rays)  # (N, S)
     free = val >= 0
     first = torch.argmax(free.to(torch.uint8), dim=1)  # first free sample (0 if none)
     keep = (val[:, 0] < 0) & free.any(dim=1)
-    u1, n1, ray, val, first, level_ray = u1[keep], n1[keep], ray[keep], val[keep], first[keep], level_ray[keep]
+    u1, n1, ray, val, first, level_ray, s = (u1[keep], n1[keep], ray[keep], val[keep], first[keep], level_ray[keep],
+                                             s[keep])
     rows = torch.arange(len(first), device=device)
     v0, v1 = val[rows, first - 1], val[rows, first]  # bracket: v0 < 0 <= v1
-    depth = s[first - 1] + (v0 / (v0 - v1)) * (s[first] - s[first - 1])  # voxels
+    s0, s1 = s[rows, first - 1], s[rows, first]
+    depth = s0 + (v0 / (v0 - v1)) * (s1 - s0)  # voxels
     u2 = u1 - ray * depth[:, None]
     n2, ok = _unit(sample.gradient(u2))
     u1, u2, n1, n2, level_ray = u1[ok], u2[ok], n1[ok], n2[ok], level_ray[ok]

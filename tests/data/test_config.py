@@ -38,9 +38,10 @@ def test_stress_profile_grips_procedural_objects_at_the_labels_friction():
     assert cfg.detect == default.detect and cfg.model == default.model
 
 
-def test_thin_objects_profile_changes_only_the_ray_start_and_the_lowest_contact():
+def test_thin_objects_profile_changes_only_the_ray_start_near_the_table():
     cfg, default = load_config(PROJECT_ROOT / "configs" / "thin_objects.toml"), load_config(DEFAULT_CONFIG)
-    assert cfg.detect == dataclasses.replace(default.detect, ray_min=0.004, min_contact_z=0.004)
+    assert default.detect.thin_height == 0 and cfg.detect.ray_min == default.detect.ray_min == 0.01
+    assert cfg.detect == dataclasses.replace(default.detect, thin_height=0.008, thin_ray_min=0.004)
     assert dataclasses.replace(cfg, detect=default.detect) == default
 
 
@@ -124,6 +125,10 @@ def test_parse_setting_reads_toml_values_and_names_the_bad_item():
     assert override(wide, **dict([parse_setting("detect.ray_min=0.1")])).detect.ray_min == 0.1
     with pytest.raises(ConfigError, match=re.escape("ray_min < ray_max")):
         override(Config(), **dict([parse_setting("detect.ray_min=0.1")]))
+    # the thin objects' start is checked only where it is used
+    assert override(Config(), **{"detect.thin_ray_min": 0.1}).detect.thin_ray_min == 0.1
+    with pytest.raises(ConfigError, match=re.escape("thin_ray_min < ray_max")):
+        override(Config(), **{"detect.thin_ray_min": 0.1, "detect.thin_height": 0.008})
 
 
 def test_the_dataclass_defaults_are_the_default_profile():

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from cpn_data.config import PROJECT_ROOT, Config, load_config
+from cpn_data.config import PROJECT_ROOT, Config, load_config, override
 from cpn_eval.contacts import sample_contacts
 from tests.eval.synthetic import box, box_sd, cube_on_table, grid_for, tsdf_volume
 
@@ -37,19 +37,49 @@ def test_pairs_cross_the_cube(cube_contacts):
 
 def test_thin_objects_profile_reaches_a_stick_the_default_misses():
     """A 9 mm stick lying flat (README "Thin objects"): its width is under the paper's 1 cm ray start, so the
-    default finds no pair on it; configs/thin_objects.toml (4 mm) pairs its long sides across its width."""
+    default finds no pair on it; configs/thin_objects.toml (4 mm for the vertices under 8 mm) pairs its long
+    sides across at the 7.5 mm layer, near its top (where the smoothed TSDF rounds its edges, so the pairs are
+    narrower than the stick), and with contacts from 4 mm at its mid-height."""
     size = (0.009, 0.04, 0.009)
     centre = (CENTRE[0], CENTRE[1], size[2] / 2)
     volume = tsdf_volume([box(centre, size)], GRID)
     assert len(sample_contacts(volume, Config())) == 0
-    c = sample_contacts(volume, load_config(PROJECT_ROOT / "configs" / "thin_objects.toml"))
-    p1, p2, n1 = (t.numpy() for t in (c.p1, c.p2, c.n1))
-    for p in (p1, p2):
-        assert np.abs(box_sd(p, centre, size)).max() < 0.003
-    across = np.abs(n1[:, 0]) > 0.9
-    assert across.sum() >= 10
-    np.testing.assert_allclose(np.linalg.norm(p2 - p1, axis=1)[across], size[0], atol=0.0015)
-    assert p1[:, 2].min() >= 0.004
+    thin = load_config(PROJECT_ROOT / "configs" / "thin_objects.toml")
+    for cfg, count, low, high in [(thin, 5, 0.0045, 0.0095), (override(thin, **{"detect.min_contact_z": 0.004}), 10,
+                                                               0.0075, 0.0105)]:
+        c = sample_contacts(volume, cfg)
+        p1, p2 = c.p1.numpy(), c.p2.numpy()
+        for p in (p1, p2):
+            assert np.abs(box_sd(p, centre, size)).max() < 0.003
+        d = (p2 - p1) / np.linalg.norm(p2 - p1, axis=1, keepdims=True)
+        across = (np.abs(d[:, 0]) > 0.99) & (np.abs(d[:, 2]) < 0.05)  # level pairs across the stick's width
+        assert across.sum() >= count
+        width = np.linalg.norm(p2 - p1, axis=1)[across]
+        assert width.min() > low and width.max() < high
+        assert p1[:, 2].min() >= cfg.detect.min_contact_z and p1[:, 2].max() < cfg.detect.thin_height
+
+
+def test_thin_objects_profile_keeps_short_pairs_near_the_table():
+    """A 9 mm plate standing 4 cm tall: configs/thin_objects.toml pairs it across its thickness only from its
+    vertices under detect.thin_height (8 mm); higher up, where short pairs slipped a third of the time in clutter
+    (README "Thin objects"), the search starts at 1 cm as by default, while a 4 mm start everywhere pairs it
+    across at every height."""
+    size = (0.009, 0.04, 0.04)
+    centre = (CENTRE[0], CENTRE[1], size[2] / 2)
+    volume = tsdf_volume([box(centre, size)], GRID)
+    thin = load_config(PROJECT_ROOT / "configs" / "thin_objects.toml")
+    c = sample_contacts(volume, thin)
+    width = np.linalg.norm((c.p2 - c.p1).numpy(), axis=1)
+    short = width < 0.01
+    assert short.sum() >= 5
+    assert c.p1.numpy()[short, 2].max() < thin.detect.thin_height
+    everywhere = override(thin, **{"detect.ray_min": 0.004, "detect.thin_height": 0.0})
+    c = sample_contacts(volume, everywhere)
+    width = np.linalg.norm((c.p2 - c.p1).numpy(), axis=1)
+    assert (c.p1.numpy()[width < 0.01, 2] > 0.02).sum() >= 5
+    # nor does it pair the 4 cm cube across its edges (the 4 mm start everywhere did, 3 mm off its faces)
+    c = sample_contacts(cube_on_table(0.04, GRID, CENTRE), thin)
+    assert len(c) > 50 and torch.linalg.norm(c.p2 - c.p1, dim=1).min() >= 0.01 - 1e-6
 
 
 def test_world_and_voxel_coordinates_agree(cube_contacts):

@@ -10,7 +10,8 @@ where the smoothed TSDF turns from negative (inside) to positive (free), searche
 at ``detect.ray_steps`` samples between ``detect.ray_min`` and
 ``detect.ray_max`` (from ``detect.thin_ray_min`` for vertices below
 ``detect.thin_height``, where that is set: thin objects lying on the table)
-and interpolated linearly between the two samples that bracket the crossing. A ray that starts outside (the first sample is not
+and interpolated linearly between the two samples that bracket the crossing.
+A ray that starts outside (the first sample is not
 negative) or never reaches free space within ``ray_max`` is dropped, so every
 pair is at most the gripper's maximum width wide. A vertex below
 ``detect.low_height`` whose normal is 10 to 60 degrees from level casts a

@@ -61,7 +61,7 @@ def test_thin_objects_profile_reaches_a_stick_the_default_misses():
 
 def test_thin_objects_profile_keeps_short_pairs_near_the_table():
     """A 9 mm plate standing 4 cm tall: configs/thin_objects.toml pairs it across its thickness only from its
-    vertices under detect.thin_height (8 mm); higher up, where short pairs slipped a third of the time in clutter
+    vertices under detect.thin_height (8 mm); higher up, where short pairs slipped a fifth of the time in clutter
     (README "Thin objects"), the search starts at 1 cm as by default, while a 4 mm start everywhere pairs it
     across at every height."""
     size = (0.009, 0.04, 0.04)

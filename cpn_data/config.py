@@ -273,9 +273,10 @@ class DetectConfig:
     #   contacts so low that even the deepest grasp depth leaves the fingertips on the table
     ray_steps: int = 50  # samples along the inverse normal
     ray_min: float = 0.01  # search start (m) along the inverse normal; the paper's code starts at 0.01
-    thin_height: float = 0.0  # surface vertices below this world height (m) search from thin_ray_min instead:
-    #   thin objects lying on the table (sticks, pencils) under 1 cm across (0: off; README, "Thin objects")
-    thin_ray_min: float = 0.004  # their search start (m)
+    thin_height: float = 0.0  # surface vertices below this world height (m) also take a crossing between
+    #   thin_ray_min and ray_min: thin objects lying on the table (sticks, pencils) under 1 cm across
+    #   (0: off; README, "Thin objects")
+    thin_ray_min: float = 0.004  # their search start (m); below ray_min
     ray_max: float = 0.08  # search end (m): the gripper's max width
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
     min_pairs: int = 32  # at least this many pairs go on, whatever the fraction ...
@@ -331,8 +332,8 @@ class DetectConfig:
         if self.ray_steps < 2 or not self.ray_min < self.ray_max:
             raise ConfigError(f"detect: need ray_steps >= 2 and ray_min < ray_max, got {self.ray_steps}, "
                               f"{self.ray_min}, {self.ray_max}")
-        if self.thin_height > 0 and not self.thin_ray_min < self.ray_max:
-            raise ConfigError(f"detect: need thin_ray_min < ray_max, got {self.thin_ray_min}, {self.ray_max}")
+        if self.thin_height > 0 and not self.thin_ray_min < self.ray_min:
+            raise ConfigError(f"detect: need thin_ray_min < ray_min, got {self.thin_ray_min}, {self.ray_min}")
         for name in ("top_fraction", "pose_fraction"):
             if getattr(self, name) > 1:
                 raise ConfigError(f"detect.{name} must be in (0, 1], got {getattr(self, name)!r}")
@@ -603,14 +604,17 @@ def parse_setting(item: str) -> tuple[str, object]:
 def override(cfg: Config, **settings) -> Config:
     """Return a copy of ``cfg`` with dotted settings replaced, skipping ``None`` values.
 
-    Example: ``override(cfg, **{"labels.max_pairs": 500})``.
+    Example: ``override(cfg, **{"labels.max_pairs": 500})``. A section's
+    checks across its settings (``ray_min < ray_max``) run once all of its
+    new values are in, so their order does not matter.
     """
+    sections: dict[str, dict] = {}
     for dotted, value in settings.items():
         if value is None:
             continue
         section, name = dotted.split(".")
-        sub = getattr(cfg, section)
-        hint = typing.get_type_hints(type(sub))[name]
-        sub = dataclasses.replace(sub, **{name: _coerce(value, hint, dotted)})
-        cfg = dataclasses.replace(cfg, **{section: sub})
+        hint = typing.get_type_hints(type(getattr(cfg, section)))[name]
+        sections.setdefault(section, {})[name] = _coerce(value, hint, dotted)
+    for section, values in sections.items():
+        cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **values)})
     return cfg

@@ -3,17 +3,18 @@
 Marching cubes runs at ``detect.mc_step`` from the first voxel layer at or
 above ``detect.min_contact_z`` (so a low object's short sides get a row of
 vertices as low as allowed). For every vertex p1 of the smoothed TSDF, the
-outward normal n1
-is the smoothed TSDF's gradient there (central differences, one voxel either
-side, read trilinearly); the opposite contact p2 is the first point along -n1
-where the smoothed TSDF turns from negative (inside) to positive (free), searched
-at ``detect.ray_steps`` samples between ``detect.ray_min`` and
-``detect.ray_max`` (from ``detect.thin_ray_min`` for vertices below
-``detect.thin_height``, where that is set: thin objects lying on the table)
-and interpolated linearly between the two samples that bracket the crossing.
-A ray that starts outside (the first sample is not
-negative) or never reaches free space within ``ray_max`` is dropped, so every
-pair is at most the gripper's maximum width wide. A vertex below
+outward normal n1 is the smoothed TSDF's gradient there (central
+differences, one voxel either side, read trilinearly); the opposite contact
+p2 is the first point along -n1 where the smoothed TSDF turns from negative
+(inside) to positive (free), searched at ``detect.ray_steps`` samples between
+``detect.ray_min`` and ``detect.ray_max`` and interpolated linearly between
+the two samples that bracket the crossing. A ray that starts outside (the
+first sample is not negative) or never reaches free space within ``ray_max``
+is dropped, so every pair is at most the gripper's maximum width wide. Where ``detect.thin_height``
+is set (thin objects lying on the table), a vertex below it whose ray
+crosses into free space between ``detect.thin_ray_min`` and ``ray_min``
+keeps that nearer crossing (samples in front of the default ones, no farther
+apart); every other ray gives exactly the default's pair. A vertex below
 ``detect.low_height`` whose normal is 10 to 60 degrees from level casts a
 second, level ray (along -n1 with its z part removed): a low object is grasped with a
 level closing axis, since a tilted one drops the lower finger into the table,
@@ -141,6 +142,26 @@ def observed_faces(contacts: "Contacts", grid) -> np.ndarray:
     return contacts.faces[seen[contacts.faces].all(axis=1)]
 
 
+def ray_samples(d, z: torch.Tensor, device) -> tuple[torch.Tensor, int, torch.Tensor]:
+    """Where the opposite-contact search samples the rays.
+
+    d: ``cfg.detect``; z: (N,) world heights of the rays' vertices (m).
+    Returns the sample distances (S,) float32 along a ray in metres, head
+    (int) and thin (N,) bool. The default samples are ``ray_steps`` from
+    ``ray_min`` to ``ray_max``, at index head on; with ``detect.thin_height``
+    set, head samples no farther apart than those lie in front of them, from
+    ``thin_ray_min`` on, and thin marks the vertices below ``thin_height``
+    that may use them (head is 0 and thin all False otherwise).
+    """
+    s = torch.linspace(d.ray_min, d.ray_max, d.ray_steps, device=device)
+    if not d.thin_height > 0:
+        return s, 0, torch.zeros(len(z), dtype=torch.bool, device=device)
+    spacing = (d.ray_max - d.ray_min) / max(d.ray_steps - 1, 1)
+    head = int(np.ceil((d.ray_min - d.thin_ray_min) / spacing - 1e-9))
+    s = torch.cat([torch.linspace(d.thin_ray_min, d.ray_min, head + 1, device=device)[:-1], s])
+    return s, head, z < d.thin_height
+
+
 def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | None = None) -> Contacts:
     """Contact pairs of a TSDF (the detector's first stage).
 
@@ -193,20 +214,23 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
         level, _ = _unit(n1[low] * n1.new_tensor([1.0, 1.0, 0.0]))
         u1, n1, ray = torch.cat([u1, u1[low]]), torch.cat([n1, n1[low]]), torch.cat([ray, level])
         level_ray = torch.cat([level_ray, torch.ones(int(low.sum()), dtype=torch.bool, device=device)])
-    s = torch.linspace(d.ray_min, d.ray_max, d.ray_steps, device=device).expand(len(u1), -1) / vs  # (N, S) voxels
-    if d.thin_height > 0:  # vertices of thin objects lying on the table search from thin_ray_min
-        thin = grid.origin[2] + (u1[:, 2] + 0.5) * vs < d.thin_height
-        s = torch.where(thin[:, None], torch.linspace(d.thin_ray_min, d.ray_max, d.ray_steps, device=device) / vs, s)
-    rays = u1[:, None, :] - ray[:, None, :] * s[:, :, None]  # (N, S, 3)
+    s, head, thin = ray_samples(d, grid.origin[2] + (u1[:, 2] + 0.5) * vs, device)
+    s = s / vs  # (S,) voxels
+    rays = u1[:, None, :] - ray[:, None, :] * s[None, :, None]  # (N, S, 3)
     val = sample(rays)  # (N, S)
-    free = val >= 0
-    first = torch.argmax(free.to(torch.uint8), dim=1)  # first free sample (0 if none)
-    keep = (val[:, 0] < 0) & free.any(dim=1)
-    u1, n1, ray, val, first, level_ray, s = (u1[keep], n1[keep], ray[keep], val[keep], first[keep], level_ray[keep],
-                                             s[keep])
+    # every ray searches the default samples (from index head), but a thin vertex whose ray starts inside at
+    # thin_ray_min and reaches free space by ray_min keeps that crossing: a pair narrower than ray_min
+    start = torch.full((len(u1),), head, dtype=torch.int64, device=device)
+    if head:
+        start[thin & (val[:, 0] < 0) & (val[:, 1:head + 1] >= 0).any(dim=1)] = 0
+    cols = torch.arange(len(s), device=device)
+    free = (val >= 0) & (cols[None, :] >= start[:, None])
+    first = torch.argmax(free.to(torch.uint8), dim=1)  # first free sample from the start (0 if none)
+    keep = (val.gather(1, start[:, None])[:, 0] < 0) & free.any(dim=1)
+    u1, n1, ray, val, first, level_ray = u1[keep], n1[keep], ray[keep], val[keep], first[keep], level_ray[keep]
     rows = torch.arange(len(first), device=device)
     v0, v1 = val[rows, first - 1], val[rows, first]  # bracket: v0 < 0 <= v1
-    s0, s1 = s[rows, first - 1], s[rows, first]
+    s0, s1 = s[first - 1], s[first]
     depth = s0 + (v0 / (v0 - v1)) * (s1 - s0)  # voxels
     u2 = u1 - ray * depth[:, None]
     n2, ok = _unit(sample.gradient(u2))

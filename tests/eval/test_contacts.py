@@ -5,7 +5,7 @@ import torch
 
 from cpn_data.config import PROJECT_ROOT, Config, load_config, override
 from cpn_eval.contacts import sample_contacts
-from tests.eval.synthetic import box, box_sd, cube_on_table, grid_for, tsdf_volume
+from tests.eval.synthetic import box, box_sd, cube_on_table, grid_for, lying_cylinder, ring, tsdf_volume
 
 GRID = grid_for((64, 64, 48))  # 0.192 x 0.192 x 0.144 m at 3 mm, table top at z = 0
 CENTRE = (0.096, 0.096)
@@ -80,6 +80,33 @@ def test_thin_objects_profile_keeps_short_pairs_near_the_table():
     # nor does it pair the 4 cm cube across its edges (the 4 mm start everywhere did, 3 mm off its faces)
     c = sample_contacts(cube_on_table(0.04, GRID, CENTRE), thin)
     assert len(c) > 50 and torch.linalg.norm(c.p2 - c.p1, dim=1).min() >= 0.01 - 1e-6
+
+
+def test_thin_objects_profile_changes_only_the_pairs_under_ray_min():
+    """configs/thin_objects.toml adds samples in front of the default ones: a scene of a stick, a lying
+    cylinder, a tilted box and a ring seen from above gets every pair of the default, exactly, except where a
+    thin vertex's ray crosses before 1 cm, and those pairs are the new short ones."""
+    shapes = [box((0.05, 0.05, 0.0045), (0.009, 0.05, 0.009), yaw=0.3),
+              lying_cylinder((0.13, 0.06, 0.012), 0.012, 0.06, yaw=1.0), box((0.06, 0.14, 0.015), (0.05, 0.03, 0.03),
+                                                                              yaw=0.7),
+              ring((0.14, 0.14, 0.006), 0.025, 0.019, 0.012)]
+    volume = tsdf_volume(shapes, GRID, view="top")
+    thin_cfg = load_config(PROJECT_ROOT / "configs" / "thin_objects.toml")
+    default, thin = sample_contacts(volume, Config()), sample_contacts(volume, thin_cfg)
+
+    def by_ray(c):
+        key = np.round(c.u1.numpy(), 4)
+        return {(tuple(k), bool(level)): row for k, level, row in zip(key, c.level.numpy(), range(len(c)))}
+
+    d, s = by_ray(default), by_ray(thin)
+    short = {k for k, i in s.items() if thin.width[i] < thin_cfg.detect.ray_min}
+    assert len(short) >= 5 and len(default) > 200
+    assert all(k[0][2] * GRID.voxel_size + GRID.origin[2] + 0.0015 < 0.008 for k in short)  # thin vertices only
+    assert set(s) - short <= set(d)
+    assert {k for k in set(d) - set(s)} <= short  # a default pair is lost only to a short one from its vertex
+    same = sorted(set(s) - short)
+    np.testing.assert_array_equal(thin.u2.numpy()[[s[k] for k in same]], default.u2.numpy()[[d[k] for k in same]])
+    assert len(same) >= len(default) - len(short)
 
 
 def test_world_and_voxel_coordinates_agree(cube_contacts):

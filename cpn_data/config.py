@@ -552,6 +552,29 @@ def load_config(path: str | Path | None = None) -> Config:
         raise ConfigError(f"{path}: {exc}") from None
 
 
+# Settings added after files of the stages were first written, each with the value that does what was done before
+# it existed (its off value). A file written before a key existed lacks it and reads as holding this value
+# (fill_added): eval-clutter into its OUT, or train --resume of its run, is not refused for the key alone. A key
+# added with a value that changes results does not belong here.
+ADDED_SETTINGS = {
+    "detect.thin_height": 0.0, "detect.thin_ray_min": 0.004,
+    "model.pair_geometry": False, "model.pair_normals": False, "model.hand_fit": 0, "model.antialias": False,
+    "model.quality_head": False,
+    "train.natural_fraction": 0.0, "train.consistency": 0.0, "train.graded_positives": 0.0, "train.quality_loss": 0.0,
+}
+
+
+def fill_added(stored: dict) -> dict:
+    """A copy of ``stored`` (a config as a dict of sections, as ``Config.to_dict`` writes it) where every key of
+    :data:`ADDED_SETTINGS` missing from a section it has holds its off value; sections it lacks stay absent."""
+    out = {name: dict(values) if isinstance(values, dict) else values for name, values in stored.items()}
+    for dotted, value in ADDED_SETTINGS.items():
+        section, key = dotted.split(".")
+        if isinstance(out.get(section), dict):
+            out[section].setdefault(key, value)
+    return out
+
+
 def settings_diff(stored: dict, current: dict, prefix: str = "", ignore: tuple[str, ...] = ()) -> list[str]:
     """Dotted keys whose values differ between two nested settings dicts, as 'key (A before, B now)'.
 

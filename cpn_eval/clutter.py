@@ -37,7 +37,7 @@ import numpy as np
 
 from cpn_data import camera, environment, noise
 from cpn_data.batch import Item, run_batch, shard_items, write_text_atomic
-from cpn_data.config import Config, settings_diff
+from cpn_data.config import Config, fill_added, settings_diff
 from cpn_data.errors import InputError
 from cpn_data.geometry import make_transform
 from cpn_data.grid import Grid
@@ -336,6 +336,8 @@ def _check_settings(out: Path, folder: str, settings: dict, overwrite: bool) -> 
         stored = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
         stored = {}
+    if isinstance(stored.get("config"), dict):  # an OUT from before a setting existed did what its off value does
+        stored["config"] = fill_added(stored["config"])
     keys = settings_diff(stored, settings, ignore=SETTINGS_FREE)
     if not keys:
         return

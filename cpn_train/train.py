@@ -30,7 +30,7 @@ from torch.utils.data.distributed import DistributedSampler
 from tqdm import tqdm
 
 from cpn_data.batch import write_text_atomic
-from cpn_data.config import Config, TsdfConfig, config_from_dict, settings_diff
+from cpn_data.config import Config, TsdfConfig, config_from_dict, fill_added, settings_diff
 from cpn_data.errors import ConfigError, CpnError, InputError
 from cpn_data.objects import held_out_names
 from cpn_data.store import read_scene, scene_object_names
@@ -199,14 +199,9 @@ def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
         raise InputError(f"{last_path}: holds a model but no training state (a best.pt or a shipped model copied "
                          f"there?), so --resume cannot continue it; to fine-tune a model, start a new --run "
                          f"with --init PT")
-    stored = {"model": state["config"]["model"], "train": dict(state["train_state"].get("train_config", {}))}
-    stored["train"].setdefault("natural_fraction", 0.0)  # runs from before the setting drew balanced pairs
-    stored["train"].setdefault("consistency", 0.0)  # ... and from before consistency had no such term
-    stored["train"].setdefault("symmetry_views", 2 if stored["train"]["consistency"] > 0 else 1)  # it came with one
-    stored["train"].setdefault("graded_positives", 0.0)  # ... and from before graded targets had binary ones
-    stored["train"].setdefault("quality_loss", 0.0)  # ... and from before the quality head
-    stored["model"] = {"pair_geometry": False, "pair_normals": False, "hand_fit": 0, "antialias": False,  # ... read no extra inputs
-                       "quality_head": False, **stored["model"]}  # and did not blur
+    stored = fill_added({"model": state["config"]["model"], "train": dict(state["train_state"].get("train_config", {}))})
+    # runs from before symmetry_views had one view, or two with the consistency term (which came with them)
+    stored["train"].setdefault("symmetry_views", 2 if stored["train"]["consistency"] > 0 else 1)
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},
                          ignore=RESUMABLE)
     if diff:

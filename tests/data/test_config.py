@@ -158,3 +158,18 @@ def test_non_finite_numbers_and_huge_grids_are_refused(tmp_path, text, message):
         load_config(p)
     with pytest.raises(ConfigError, match="finite"):
         override(Config(), **{"labels.friction": float("inf")})
+
+
+def test_added_settings_name_real_settings_and_fill_only_what_is_missing():
+    from cpn_data.config import ADDED_SETTINGS, fill_added
+
+    current = Config().to_dict()
+    for dotted, value in ADDED_SETTINGS.items():
+        section, key = dotted.split(".")
+        assert key in current[section] and type(value) is type(current[section][key]), dotted
+    # the default profile runs with the thin objects' keys off: OUTs from before them resume
+    assert override(Config(), **ADDED_SETTINGS).detect == Config().detect
+    stored = {"detect": {"ray_min": 0.01, "thin_height": 0.008}, "eval": {"rounds": 3}}
+    filled = fill_added(stored)
+    assert filled["detect"] == {"ray_min": 0.01, "thin_height": 0.008, "thin_ray_min": 0.004}
+    assert filled["eval"] == {"rounds": 3} and "model" not in filled and "thin_ray_min" not in stored["detect"]

@@ -1,5 +1,6 @@
 """cpn eval-clutter end to end on a tiny object set: results.json, resume, shards, CLI."""
 import json
+import re
 
 import numpy as np
 import pytest
@@ -140,6 +141,16 @@ def test_other_settings_into_the_same_out_are_refused(objects, full_run, tmp_pat
     # training settings never reach an evaluation: the finished rounds are reused, not refused
     before = read_records(out / "rounds")
     evaluate(override(_cfg(), **{"train.pairs_per_volume": 64}), str(objects), out, scorer="antipodal")
+    assert read_records(out / "rounds") == before
+    # an OUT written before detect.thin_height existed did what its off value does: resumed with it, refused with
+    # another value
+    stored = json.loads((out / "config.json").read_text())
+    for key in ("thin_height", "thin_ray_min"):
+        del stored["config"]["detect"][key]
+    (out / "config.json").write_text(json.dumps(stored))
+    with pytest.raises(InputError, match=re.escape("other settings: config.detect.thin_height (0.0 before, 0.008 now)")):
+        evaluate(override(_cfg(), **{"detect.thin_height": 0.008}), str(objects), out, scorer="antipodal")
+    evaluate(_cfg(), str(objects), out, scorer="antipodal")
     assert read_records(out / "rounds") == before
     with pytest.raises(InputError, match="other settings: scorer"):
         evaluate(_cfg(), str(objects), out, scorer="random")

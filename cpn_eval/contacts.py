@@ -10,11 +10,12 @@ p2 is the first point along -n1 where the smoothed TSDF turns from negative
 ``detect.ray_min`` and ``detect.ray_max`` and interpolated linearly between
 the two samples that bracket the crossing. A ray that starts outside (the
 first sample is not negative) or never reaches free space within ``ray_max``
-is dropped, so every pair is at most the gripper's maximum width wide. Where ``detect.thin_height``
-is set (thin objects lying on the table), a vertex below it whose ray
-crosses into free space between ``detect.thin_ray_min`` and ``ray_min``
-keeps that nearer crossing (samples in front of the default ones, no farther
-apart); every other ray gives exactly the default's pair. A vertex below
+is dropped, so every pair is at most the gripper's maximum width wide.
+Where ``detect.thin_height`` is set (thin objects lying on the table), a
+vertex below it whose ray crosses into free space between
+``detect.thin_ray_min`` and ``ray_min`` keeps that nearer crossing (samples
+in front of the default ones, no farther apart); every other ray gives
+exactly the default's pair. A vertex below
 ``detect.low_height`` whose normal is 10 to 60 degrees from level casts a
 second, level ray (along -n1 with its z part removed): a low object is grasped with a
 level closing axis, since a tilted one drops the lower finger into the table,
@@ -146,12 +147,12 @@ def ray_samples(d, z: torch.Tensor, device) -> tuple[torch.Tensor, int, torch.Te
     """Where the opposite-contact search samples the rays.
 
     d: ``cfg.detect``; z: (N,) world heights of the rays' vertices (m).
-    Returns the sample distances (S,) float32 along a ray in metres, head
-    (int) and thin (N,) bool. The default samples are ``ray_steps`` from
-    ``ray_min`` to ``ray_max``, at index head on; with ``detect.thin_height``
-    set, head samples no farther apart than those lie in front of them, from
-    ``thin_ray_min`` on, and thin marks the vertices below ``thin_height``
-    that may use them (head is 0 and thin all False otherwise).
+    Returns s (S,) float32, the sample distances along a ray (m); head, the
+    index of the first of the default samples (``ray_steps`` from ``ray_min``
+    to ``ray_max``); and thin (N,) bool, the vertices below
+    ``detect.thin_height`` that may use the head samples in front of those
+    (from ``thin_ray_min``, no farther apart). With ``thin_height`` 0, head is
+    0 and thin all False.
     """
     s = torch.linspace(d.ray_min, d.ray_max, d.ray_steps, device=device)
     if not d.thin_height > 0:

@@ -199,7 +199,8 @@ def _resume_state(last_path: Path, cfg: Config, data: dict) -> dict:
         raise InputError(f"{last_path}: holds a model but no training state (a best.pt or a shipped model copied "
                          f"there?), so --resume cannot continue it; to fine-tune a model, start a new --run "
                          f"with --init PT")
-    stored = fill_added({"model": state["config"]["model"], "train": dict(state["train_state"].get("train_config", {}))})
+    train_config = dict(state["train_state"].get("train_config", {}))
+    stored = fill_added({"model": state["config"]["model"], "train": train_config})
     # runs from before symmetry_views had one view, or two with the consistency term (which came with them)
     stored["train"].setdefault("symmetry_views", 2 if stored["train"]["consistency"] > 0 else 1)
     diff = settings_diff(stored, {"model": dataclasses.asdict(cfg.model), "train": dataclasses.asdict(cfg.train)},

@@ -148,7 +148,8 @@ def test_other_settings_into_the_same_out_are_refused(objects, full_run, tmp_pat
     for key in ("thin_height", "thin_ray_min"):
         del stored["config"]["detect"][key]
     (out / "config.json").write_text(json.dumps(stored))
-    with pytest.raises(InputError, match=re.escape("other settings: config.detect.thin_height (0.0 before, 0.008 now)")):
+    refused = "other settings: config.detect.thin_height (0.0 before, 0.008 now)"
+    with pytest.raises(InputError, match=re.escape(refused)):
         evaluate(override(_cfg(), **{"detect.thin_height": 0.008}), str(objects), out, scorer="antipodal")
     evaluate(_cfg(), str(objects), out, scorer="antipodal")
     assert read_records(out / "rounds") == before

@@ -276,7 +276,7 @@ class DetectConfig:
     thin_height: float = 0.0  # surface vertices below this world height (m) also take a crossing between
     #   thin_ray_min and ray_min: thin objects lying on the table (sticks, pencils) under 1 cm across
     #   (0: off; README, "Thin objects")
-    thin_ray_min: float = 0.004  # their search start (m); below ray_min
+    thin_ray_min: float = 0.004  # their search start (m); at or above ray_min it adds nothing
     ray_max: float = 0.08  # search end (m): the gripper's max width
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)
     min_pairs: int = 32  # at least this many pairs go on, whatever the fraction ...
@@ -332,8 +332,6 @@ class DetectConfig:
         if self.ray_steps < 2 or not self.ray_min < self.ray_max:
             raise ConfigError(f"detect: need ray_steps >= 2 and ray_min < ray_max, got {self.ray_steps}, "
                               f"{self.ray_min}, {self.ray_max}")
-        if self.thin_height > 0 and not self.thin_ray_min < self.ray_min:
-            raise ConfigError(f"detect: need thin_ray_min < ray_min, got {self.thin_ray_min}, {self.ray_min}")
         for name in ("top_fraction", "pose_fraction"):
             if getattr(self, name) > 1:
                 raise ConfigError(f"detect.{name} must be in (0, 1], got {getattr(self, name)!r}")

@@ -151,11 +151,11 @@ def ray_samples(d, z: torch.Tensor, device) -> tuple[torch.Tensor, int, torch.Te
     index of the first of the default samples (``ray_steps`` from ``ray_min``
     to ``ray_max``); and thin (N,) bool, the vertices below
     ``detect.thin_height`` that may use the head samples in front of those
-    (from ``thin_ray_min``, no farther apart). With ``thin_height`` 0, head is
-    0 and thin all False.
+    (from ``thin_ray_min``, no farther apart). With ``thin_height`` 0, or
+    ``thin_ray_min`` not under ``ray_min``, head is 0 and thin all False.
     """
     s = torch.linspace(d.ray_min, d.ray_max, d.ray_steps, device=device)
-    if not d.thin_height > 0:
+    if not (d.thin_height > 0 and d.thin_ray_min < d.ray_min):
         return s, 0, torch.zeros(len(z), dtype=torch.bool, device=device)
     spacing = (d.ray_max - d.ray_min) / max(d.ray_steps - 1, 1)
     head = int(np.ceil((d.ray_min - d.thin_ray_min) / spacing - 1e-9))

@@ -125,10 +125,9 @@ def test_parse_setting_reads_toml_values_and_names_the_bad_item():
     assert override(wide, **dict([parse_setting("detect.ray_min=0.1")])).detect.ray_min == 0.1
     with pytest.raises(ConfigError, match=re.escape("ray_min < ray_max")):
         override(Config(), **dict([parse_setting("detect.ray_min=0.1")]))
-    # the thin objects' start is checked only where it is used
-    assert override(Config(), **{"detect.thin_ray_min": 0.1}).detect.thin_ray_min == 0.1
-    with pytest.raises(ConfigError, match=re.escape("thin_ray_min < ray_min, got 0.01, 0.01")):
-        override(Config(), **{"detect.thin_ray_min": 0.01, "detect.thin_height": 0.008})
+    # a thin objects' start at or past ray_min adds nothing, and is no error (a 4 mm ray_min everywhere)
+    assert override(Config(), **{"detect.thin_ray_min": 0.1, "detect.thin_height": 0.008}).detect.thin_ray_min == 0.1
+    assert override(Config(), **{"detect.ray_min": 0.004, "detect.thin_height": 0.008}).detect.ray_min == 0.004
 
 
 def test_the_dataclass_defaults_are_the_default_profile():

@@ -107,6 +107,9 @@ def test_thin_objects_profile_changes_only_the_pairs_under_ray_min():
     same = sorted(set(s) - short)
     np.testing.assert_array_equal(thin.u2.numpy()[[s[k] for k in same]], default.u2.numpy()[[d[k] for k in same]])
     assert len(same) >= len(default) - len(short)
+    # a thin start at ray_min adds nothing
+    level = sample_contacts(volume, override(thin_cfg, **{"detect.thin_ray_min": 0.01}))
+    np.testing.assert_array_equal(level.u2.numpy(), default.u2.numpy())
 
 
 def test_world_and_voxel_coordinates_agree(cube_contacts):

@@ -27,6 +27,7 @@ Everything runs in torch on the volume's device except marching cubes
 from __future__ import annotations
 
 import time
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,7 +53,9 @@ class Contacts:
     opposite contact). u1, u2: (N, 3) float32 continuous voxel coordinates of
     the same points. n1, n2: (N, 3) float32 outward unit normals (TSDF
     gradient) at p1 and p2, world frame. level: (N,) bool, True where p2 came
-    from the level ray of a low vertex. vertices: (V, 3) float32 world and
+    from the level ray of a low vertex. thin: (N,) bool, True where p2 is a
+    thin vertex's crossing before ``detect.ray_min`` (``detect.thin_height``).
+    vertices: (V, 3) float32 world and
     faces: (F, 3) int64: the marching-cubes surface (all vertices, for drawing).
     tsdf, smoothed: (nx, ny, nz) float32 input and smoothed TSDF. grid: the
     volume's :class:`cpn_data.grid.Grid`. timings_ms: smoothing, marching_cubes, ray_search.
@@ -71,6 +74,14 @@ class Contacts:
     grid: Grid | None = None
     timings_ms: dict = field(default_factory=dict)
     level: torch.Tensor | None = None  # (N,) bool; None where not recorded (pairs made elsewhere)
+    thin: torch.Tensor | None = None  # (N,) bool; None where not recorded
+
+    def subset(self, keep: torch.Tensor) -> "Contacts":
+        """The pairs ``keep`` ((N,) bool or indices) of these, with the same surface, TSDFs and grid."""
+        pick = {name: getattr(self, name)[keep] for name in ("p1", "p2", "u1", "u2", "n1", "n2")}
+        for name in ("level", "thin"):
+            pick[name] = None if getattr(self, name) is None else getattr(self, name)[keep]
+        return dataclasses.replace(self, **pick)
 
     def __len__(self) -> int:
         return int(self.p1.shape[0])
@@ -229,13 +240,14 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
     first = torch.argmax(free.to(torch.uint8), dim=1)  # first free sample from the start (0 if none)
     keep = (val.gather(1, start[:, None])[:, 0] < 0) & free.any(dim=1)
     u1, n1, ray, val, first, level_ray = u1[keep], n1[keep], ray[keep], val[keep], first[keep], level_ray[keep]
+    thin_pair = start[keep] < head
     rows = torch.arange(len(first), device=device)
     v0, v1 = val[rows, first - 1], val[rows, first]  # bracket: v0 < 0 <= v1
     s0, s1 = s[first - 1], s[first]
     depth = s0 + (v0 / (v0 - v1)) * (s1 - s0)  # voxels
     u2 = u1 - ray * depth[:, None]
     n2, ok = _unit(sample.gradient(u2))
-    u1, u2, n1, n2, level_ray = u1[ok], u2[ok], n1[ok], n2[ok], level_ray[ok]
+    u1, u2, n1, n2, level_ray, thin_pair = u1[ok], u2[ok], n1[ok], n2[ok], level_ray[ok], thin_pair[ok]
     p1 = origin + (u1 + 0.5) * vs
     p2 = origin + (u2 + 0.5) * vs
     sync_device(device)
@@ -243,4 +255,5 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
 
     vertices = (np.asarray(grid.origin) + (verts + 0.5) * vs).astype(np.float32)
     return Contacts(p1=p1, p2=p2, u1=u1, u2=u2, n1=n1, n2=n2, vertices=vertices, faces=faces,
-                    tsdf=raw, smoothed=smoothed, grid=grid, timings_ms=timings, level=level_ray)
+                    tsdf=raw, smoothed=smoothed, grid=grid, timings_ms=timings, level=level_ray,
+                    thin=thin_pair)

@@ -22,7 +22,10 @@ program can wrap it:
    included); poses with at most ``detect.max_occupied`` blocked points are
    free, and the best ``detect.pose_fraction`` of the checked poses (at least
    ``detect.min_poses``), clear poses (no near point) first, then by fewest
-   doubtful points, then score, go on;
+   doubtful points, then score, go on; the pairs narrower than
+   ``detect.ray_min`` that ``detect.thin_height`` adds (thin objects lying
+   on the table) go through this step only when no other pair has a free
+   pose;
 4. non-maximum suppression over position and orientation, clear poses first,
    then by score.
 """
@@ -133,7 +136,10 @@ class Detection(NamedTuple):
     every pair whose poses were checked), poses (approaches above
     the table, collision-checked), deep_poses (of those, with a grasp depth),
     free_poses (within ``max_occupied``), kept_poses (to NMS), grasps,
-    unknown / speckle / doubtful (voxels).
+    unknown / speckle / doubtful (voxels), thin_pairs (pairs under
+    ``detect.ray_min`` from ``detect.thin_height``) and thin_fallback (1
+    where no other pair had a free pose and the counts before it are the
+    thin pairs').
     """
 
     grasps: list
@@ -206,7 +212,17 @@ class GraspDetector:
         counts = {"pairs": len(contacts), "unknown": int(unknown.unknown.sum()),
                   "speckle": int(unknown.speckle.sum()), "doubtful": int(unknown.doubtful.sum())}
         obstacles = Obstacles(obstacles, device) if obstacles is not None and len(obstacles) else None
-        p = self._poses(volume, contacts, scores, unknown, obstacles, counts)
+        # a thin object's pairs under ray_min (detect.thin_height) are the fallback: used only where no other
+        # pair has a free pose, so every detection that finds a grasp without them finds the same one
+        thin = contacts.thin.to(device) if contacts.thin is not None else torch.zeros(0, dtype=torch.bool)
+        counts.update(thin_pairs=int(thin.sum()), thin_fallback=0)
+        if counts["thin_pairs"]:
+            p = self._poses(volume, contacts.subset(~thin), scores[~thin], unknown, obstacles, counts)
+            if len(p["T"]) == 0:
+                p = self._poses(volume, contacts.subset(thin), scores[thin], unknown, obstacles, counts)
+                counts["thin_fallback"] = 1
+        else:
+            p = self._poses(volume, contacts, scores, unknown, obstacles, counts)
         sync_device(device)
         timings["approach_collision"] = 1e3 * (time.perf_counter() - t)
 

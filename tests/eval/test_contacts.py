@@ -100,6 +100,7 @@ def test_thin_objects_profile_changes_only_the_pairs_under_ray_min():
 
     d, s = by_ray(default), by_ray(thin)
     short = {k for k, i in s.items() if thin.width[i] < thin_cfg.detect.ray_min}
+    assert torch.equal(thin.thin, thin.width < thin_cfg.detect.ray_min) and not default.thin.any()
     assert len(short) >= 5 and len(default) > 200
     assert all(k[0][2] * GRID.voxel_size + GRID.origin[2] + 0.0015 < 0.008 for k in short)  # thin vertices only
     assert set(s) - short <= set(d)

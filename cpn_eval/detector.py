@@ -138,8 +138,8 @@ class Detection(NamedTuple):
     free_poses (within ``max_occupied``), kept_poses (to NMS), grasps,
     unknown / speckle / doubtful (voxels), thin_pairs (pairs under
     ``detect.ray_min`` from ``detect.thin_height``) and thin_fallback (1
-    where no other pair had a free pose and the counts before it are the
-    thin pairs').
+    where no other pair had a free pose, so the thin pairs were scored and
+    tried, and the counts before it are theirs).
     """
 
     grasps: list
@@ -198,31 +198,32 @@ class GraspDetector:
         timings = dict(contacts.timings_ms)
         timings["smoothing"] += t_unknown
 
+        # a thin object's pairs under ray_min (detect.thin_height) are the fallback: scored and tried only where
+        # no other pair has a free pose, so every detection that finds a grasp without them finds the same one
+        thin = contacts.thin.to(device) if contacts.thin is not None else torch.zeros(0, dtype=torch.bool)
+        pairs = contacts.subset(~thin) if bool(thin.any()) else contacts
+
         # 2. scores
         t = time.perf_counter()
-        scores = self.scorer.score(contacts.tsdf, contacts).to(device=device, dtype=torch.float32)
-        if scores.shape != (len(contacts),):
-            raise RuntimeError(f"scorer {self.scorer.name} returned shape {tuple(scores.shape)} "
-                               f"for {len(contacts)} pairs")
-        sync_device(device)
+        scores = self._score(pairs, device)
         timings["network"] = 1e3 * (time.perf_counter() - t)
 
         # 3. approaches and collisions
         t = time.perf_counter()
         counts = {"pairs": len(contacts), "unknown": int(unknown.unknown.sum()),
-                  "speckle": int(unknown.speckle.sum()), "doubtful": int(unknown.doubtful.sum())}
+                  "speckle": int(unknown.speckle.sum()), "doubtful": int(unknown.doubtful.sum()),
+                  "thin_pairs": int(thin.sum()), "thin_fallback": 0}
         obstacles = Obstacles(obstacles, device) if obstacles is not None and len(obstacles) else None
-        # a thin object's pairs under ray_min (detect.thin_height) are the fallback: used only where no other
-        # pair has a free pose, so every detection that finds a grasp without them finds the same one
-        thin = contacts.thin.to(device) if contacts.thin is not None else torch.zeros(0, dtype=torch.bool)
-        counts.update(thin_pairs=int(thin.sum()), thin_fallback=0)
-        if counts["thin_pairs"]:
-            p = self._poses(volume, contacts.subset(~thin), scores[~thin], unknown, obstacles, counts)
-            if len(p["T"]) == 0:
-                p = self._poses(volume, contacts.subset(thin), scores[thin], unknown, obstacles, counts)
-                counts["thin_fallback"] = 1
-        else:
-            p = self._poses(volume, contacts, scores, unknown, obstacles, counts)
+        p = self._poses(volume, pairs, scores, unknown, obstacles, counts)
+        if len(p["T"]) == 0 and counts["thin_pairs"]:
+            pairs = contacts.subset(thin)
+            t_score = time.perf_counter()
+            scores = self._score(pairs, device)
+            scoring = time.perf_counter() - t_score
+            timings["network"] += 1e3 * scoring
+            t += scoring  # (scoring is not approach time)
+            p = self._poses(volume, pairs, scores, unknown, obstacles, counts)
+            counts["thin_fallback"] = 1
         sync_device(device)
         timings["approach_collision"] = 1e3 * (time.perf_counter() - t)
 
@@ -240,6 +241,15 @@ class GraspDetector:
         timings["total"] = 1e3 * (time.perf_counter() - start)
         counts["grasps"] = len(grasps)
         return Detection(grasps, timings, contacts, counts)
+
+    def _score(self, contacts: Contacts, device: torch.device) -> torch.Tensor:
+        """(N,) float32 scores of ``contacts`` on ``device`` (the scorer's, checked for shape)."""
+        scores = self.scorer.score(contacts.tsdf, contacts).to(device=device, dtype=torch.float32)
+        if scores.shape != (len(contacts),):
+            raise RuntimeError(f"scorer {self.scorer.name} returned shape {tuple(scores.shape)} "
+                               f"for {len(contacts)} pairs")
+        sync_device(device)
+        return scores
 
     def _poses(self, volume: Volume, contacts: Contacts, scores: torch.Tensor, unknown: UnknownSpace,
                obstacles: Obstacles | None, counts: dict) -> dict:

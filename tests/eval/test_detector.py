@@ -383,8 +383,8 @@ def test_max_checked_pairs_goes_down_the_ranking_while_no_pose_is_free():
 
 def test_thin_pairs_are_the_fallback_when_no_other_pair_is_free():
     """detect.thin_height (README "Thin objects"): a 9 mm stick lying alone gets a grasp across it only with the
-    setting; beside a 4 cm cube the setting changes nothing, since the cube's pairs have free poses, and the
-    stick's short pairs are not tried."""
+    setting; beside a 4 cm cube a 9 mm plate's short pairs change nothing, not even the random scores, since the
+    other pairs have free poses."""
     thin_cfg = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, thin_height=0.008))
     paper = dataclasses.replace(CFG, detect=dataclasses.replace(CFG.detect, thin_height=0.0))
     stick = box((0.06, 0.096, 0.0045), (0.009, 0.04, 0.009))
@@ -393,8 +393,11 @@ def test_thin_pairs_are_the_fallback_when_no_other_pair_is_free():
     grasps, _, contacts, counts = GraspDetector(AntipodalScorer(), thin_cfg).detect(alone)
     assert grasps and counts["thin_fallback"] == 1 and counts["thin_pairs"] == int(contacts.thin.sum()) >= 5
     assert all(g.width < CFG.detect.ray_min and abs(g.position[0] - 0.06) < 0.01 for g in grasps)
-    beside = tsdf_volume([stick, box((0.13, 0.096, 0.02), (0.04, 0.04, 0.04))], GRID, view="top")
-    with_thin = GraspDetector(AntipodalScorer(), thin_cfg).detect(beside)
-    without = GraspDetector(AntipodalScorer(), paper).detect(beside)
-    assert with_thin.counts["thin_pairs"] >= 5 and with_thin.counts["thin_fallback"] == 0 and without.grasps
-    assert [g.to_dict() for g in with_thin.grasps] == [g.to_dict() for g in without.grasps]
+    # a 2 cm tall plate 9 mm thick, whose thin pairs lie among the others, beside the cube
+    plate = box((0.05, 0.096, 0.01), (0.009, 0.04, 0.02))
+    beside = tsdf_volume([plate, box((0.13, 0.096, 0.02), (0.04, 0.04, 0.04))], GRID, view="top")
+    for scorer in (AntipodalScorer, lambda: RandomScorer(seed=3)):  # random draws only for the pairs it scores
+        with_thin = GraspDetector(scorer(), thin_cfg).detect(beside)
+        without = GraspDetector(scorer(), paper).detect(beside)
+        assert with_thin.counts["thin_pairs"] >= 5 and with_thin.counts["thin_fallback"] == 0 and without.grasps
+        assert [g.to_dict() for g in with_thin.grasps] == [g.to_dict() for g in without.grasps]

@@ -318,8 +318,8 @@ class DetectConfig:
         _positive(self, "detect", "mc_step", "ray_steps", "ray_max", "top_fraction", "approaches", "max_top_pairs",
                   "collision_spacing", "pose_fraction", "nms_angle", "max_grasps", "doubt_distance")
         _nonnegative(self, "detect", "ray_min", "thin_height", "thin_ray_min", "min_pairs", "max_checked_pairs",
-                     "max_occupied", "min_poses", "nms_radius", "low_height", "table_clearance", "pad_margin", "speckle_radius", "clearance",
-                     "quality_penalty", "quality_weight")
+                     "max_occupied", "min_poses", "nms_radius", "low_height", "table_clearance", "pad_margin",
+                     "speckle_radius", "clearance", "quality_penalty", "quality_weight")
         if self.quality_source not in ("tsdf", "network"):
             raise ConfigError(f"detect.quality_source must be 'tsdf' or 'network', got {self.quality_source!r}")
         if self.speckle_radius > 1:  # cpn_eval.unknown packs two counts of a neighbourhood into one float32

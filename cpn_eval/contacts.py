@@ -26,8 +26,8 @@ Everything runs in torch on the volume's device except marching cubes
 """
 from __future__ import annotations
 
-import time
 import dataclasses
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -228,12 +228,15 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
         level_ray = torch.cat([level_ray, torch.ones(int(low.sum()), dtype=torch.bool, device=device)])
     s, head, thin = ray_samples(d, grid.origin[2] + (u1[:, 2] + 0.5) * vs, device)
     s = s / vs  # (S,) voxels
-    rays = u1[:, None, :] - ray[:, None, :] * s[None, :, None]  # (N, S, 3)
-    val = sample(rays)  # (N, S)
-    # every ray searches the default samples (from index head), but a thin vertex whose ray starts inside at
-    # thin_ray_min and reaches free space by ray_min keeps that crossing: a pair narrower than ray_min
+    # every ray searches the default samples (from index head); only a thin vertex's ray reads the head samples
+    # in front of them, and one that starts inside at thin_ray_min and reaches free space by ray_min keeps that
+    # crossing: a pair narrower than ray_min
+    val = sample(u1[:, None, :] - ray[:, None, :] * s[None, head:, None])  # (N, S - head)
     start = torch.full((len(u1),), head, dtype=torch.int64, device=device)
     if head:
+        front = torch.zeros((len(u1), head), dtype=val.dtype, device=device)  # not read where start == head
+        front[thin] = sample(u1[thin, None, :] - ray[thin, None, :] * s[None, :head, None])
+        val = torch.cat([front, val], dim=1)  # (N, S)
         start[thin & (val[:, 0] < 0) & (val[:, 1:head + 1] >= 0).any(dim=1)] = 0
     cols = torch.arange(len(s), device=device)
     free = (val >= 0) & (cols[None, :] >= start[:, None])
@@ -243,8 +246,7 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
     thin_pair = start[keep] < head
     rows = torch.arange(len(first), device=device)
     v0, v1 = val[rows, first - 1], val[rows, first]  # bracket: v0 < 0 <= v1
-    s0, s1 = s[first - 1], s[first]
-    depth = s0 + (v0 / (v0 - v1)) * (s1 - s0)  # voxels
+    depth = s[first - 1] + (v0 / (v0 - v1)) * (s[first] - s[first - 1])  # voxels
     u2 = u1 - ray * depth[:, None]
     n2, ok = _unit(sample.gradient(u2))
     u1, u2, n1, n2, level_ray, thin_pair = u1[ok], u2[ok], n1[ok], n2[ok], level_ray[ok], thin_pair[ok]

@@ -27,7 +27,8 @@ $(VENV)/.installed: pyproject.toml
 # The whole chain on the built-in primitives, sized for a 2-core CPU (a few minutes):
 # label the objects, make a handful of scenes, train briefly, detect grasps on one scene
 # (with the shipped assets/cpn.pt; the demo's own two-epoch run is in out/demo/run), then
-# two rounds of clutter removal with the Panda arm and the shipped model.
+# two rounds of clutter removal with the Panda arm and the shipped model (redone where an older
+# out/demo/eval was made with other settings).
 demo: install
 	$(CPN) label-meshes --objects primitives --out $(DEMO) --workers 2
 	$(CPN) make-scenes --objects primitives --labels $(DEMO)/labels --out $(DEMO) --num-scenes 12 --workers 2
@@ -35,7 +36,7 @@ demo: install
 	scene=$$(ls $(DEMO)/scenes/*.h5 | head -n 1) && \
 	$(CPN) show-scene $$scene --out $(DEMO)/png && \
 	$(CPN) detect $$scene --scorer cpn --out $(DEMO)/grasps.json --png $(DEMO)/grasps.png
-	$(CPN) eval-clutter --objects primitives --out $(DEMO)/eval --rounds 2 --workers 2
+	$(CPN) eval-clutter --objects primitives --out $(DEMO)/eval --rounds 2 --workers 2 --overwrite
 
 test: install
 	$(PY) -m pytest

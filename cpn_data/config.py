@@ -273,9 +273,9 @@ class DetectConfig:
     #   contacts so low that even the deepest grasp depth leaves the fingertips on the table
     ray_steps: int = 50  # samples along the inverse normal
     ray_min: float = 0.01  # search start (m) along the inverse normal; the paper's code starts at 0.01
-    thin_height: float = 0.0  # surface vertices below this world height (m) also take a crossing between
+    thin_height: float = 0.008  # surface vertices below this world height (m) also take a crossing between
     #   thin_ray_min and ray_min: thin objects lying on the table (sticks, pencils) under 1 cm across, whose
-    #   pairs are tried only when no other pair has a free pose (0: off; README, "Thin objects")
+    #   pairs are tried only when no other pair has a free pose (0: off, the paper's search; README, "Thin objects")
     thin_ray_min: float = 0.004  # their search start (m); at or above ray_min it adds nothing
     ray_max: float = 0.08  # search end (m): the gripper's max width
     top_fraction: float = 0.03  # share of pairs, by score, that go to approach selection (README: why 3 %)

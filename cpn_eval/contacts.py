@@ -13,9 +13,10 @@ first sample is not negative) or never reaches free space within ``ray_max``
 is dropped, so every pair is at most the gripper's maximum width wide.
 Where ``detect.thin_height`` is set (thin objects lying on the table), a
 vertex below it whose ray crosses into free space between
-``detect.thin_ray_min`` and ``ray_min`` keeps that nearer crossing (samples
-in front of the default ones, no farther apart); every other ray gives
-exactly the default's pair. A vertex below
+``detect.thin_ray_min`` and ``ray_min`` also gets that nearer crossing as a
+thin pair (samples in front of the default ones, no farther apart), after
+all the others: the pairs before them are exactly the paper's search's
+(``thin_height`` 0), in its order. A vertex below
 ``detect.low_height`` whose normal is 10 to 60 degrees from level casts a
 second, level ray (along -n1 with its z part removed): a low object is grasped with a
 level closing axis, since a tilted one drops the lower finger into the table,
@@ -228,16 +229,20 @@ def sample_contacts(volume: Volume, cfg, device=None, surface: torch.Tensor | No
         level_ray = torch.cat([level_ray, torch.ones(int(low.sum()), dtype=torch.bool, device=device)])
     s, head, thin = ray_samples(d, grid.origin[2] + (u1[:, 2] + 0.5) * vs, device)
     s = s / vs  # (S,) voxels
-    # every ray searches the default samples (from index head); only a thin vertex's ray reads the head samples
-    # in front of them, and one that starts inside at thin_ray_min and reaches free space by ray_min keeps that
-    # crossing: a pair narrower than ray_min
+    # every ray searches the default samples (from index head): the paper's pairs, in the paper's order. Only a
+    # thin vertex's ray reads the head samples in front of them, and one that starts inside at thin_ray_min and
+    # reaches free space by ray_min adds that crossing as a second, thin pair (narrower than ray_min) after
+    # all the others; its paper pair, where it has one, stays
     val = sample(u1[:, None, :] - ray[:, None, :] * s[None, head:, None])  # (N, S - head)
     start = torch.full((len(u1),), head, dtype=torch.int64, device=device)
     if head:
         front = torch.zeros((len(u1), head), dtype=val.dtype, device=device)  # not read where start == head
         front[thin] = sample(u1[thin, None, :] - ray[thin, None, :] * s[None, :head, None])
         val = torch.cat([front, val], dim=1)  # (N, S)
-        start[thin & (val[:, 0] < 0) & (val[:, 1:head + 1] >= 0).any(dim=1)] = 0
+        extra = torch.nonzero(thin & (val[:, 0] < 0) & (val[:, 1:head + 1] >= 0).any(dim=1))[:, 0]
+        u1, n1, ray, level_ray = (torch.cat([x, x[extra]]) for x in (u1, n1, ray, level_ray))
+        val = torch.cat([val, val[extra]])
+        start = torch.cat([start, torch.zeros(len(extra), dtype=torch.int64, device=device)])
     cols = torch.arange(len(s), device=device)
     free = (val >= 0) & (cols[None, :] >= start[:, None])
     first = torch.argmax(free.to(torch.uint8), dim=1)  # first free sample from the start (0 if none)

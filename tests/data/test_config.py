@@ -8,8 +8,7 @@ from cpn_data.config import DEFAULT_CONFIG, PROJECT_ROOT, Config, load_config, o
 from cpn_data.errors import ConfigError
 
 
-@pytest.mark.parametrize("name", ["default.toml", "paper.toml", "wrist_views.toml", "stress.toml",
-                                  "thin_objects.toml"])
+@pytest.mark.parametrize("name", ["default.toml", "paper.toml", "wrist_views.toml", "stress.toml"])
 def test_profiles_load(name):
     cfg = load_config(PROJECT_ROOT / "configs" / name)
     assert cfg.tsdf.shape == (128, 128, 96)
@@ -38,11 +37,13 @@ def test_stress_profile_grips_procedural_objects_at_the_labels_friction():
     assert cfg.detect == default.detect and cfg.model == default.model
 
 
-def test_thin_objects_profile_changes_only_the_ray_start_near_the_table():
-    cfg, default = load_config(PROJECT_ROOT / "configs" / "thin_objects.toml"), load_config(DEFAULT_CONFIG)
-    assert default.detect.thin_height == 0 and cfg.detect.ray_min == default.detect.ray_min == 0.01
-    assert cfg.detect == dataclasses.replace(default.detect, thin_height=0.008, thin_ray_min=0.004)
-    assert dataclasses.replace(cfg, detect=default.detect) == default
+def test_thin_search_is_on_in_both_profiles_after_the_papers_start():
+    """The thin objects' fallback (README "Thin objects") is on in the dataclass and both profiles; the paper's own
+    search, which starts every ray at 1 cm, is thin_height 0."""
+    default, paper = load_config(DEFAULT_CONFIG), load_config(PROJECT_ROOT / "configs" / "paper.toml")
+    for cfg in (Config(), default, paper):
+        assert (cfg.detect.thin_height, cfg.detect.thin_ray_min, cfg.detect.ray_min) == (0.008, 0.004, 0.01)
+    assert override(default, **{"detect.thin_height": 0}).detect.thin_height == 0
 
 
 def test_unknown_key_names_file_and_key(tmp_path):
@@ -166,8 +167,8 @@ def test_added_settings_name_real_settings_and_fill_only_what_is_missing():
     for dotted, value in ADDED_SETTINGS.items():
         section, key = dotted.split(".")
         assert key in current[section] and type(value) is type(current[section][key]), dotted
-    # the default profile runs with the thin objects' keys off: OUTs from before them resume
-    assert override(Config(), **ADDED_SETTINGS).detect == Config().detect
+    # OUTs from before the thin objects' keys ran the paper's search, which the default now adds the fallback to
+    assert override(Config(), **ADDED_SETTINGS).detect == dataclasses.replace(Config().detect, thin_height=0.0)
     stored = {"detect": {"ray_min": 0.01, "thin_height": 0.008}, "eval": {"rounds": 3}}
     filled = fill_added(stored)
     assert filled["detect"] == {"ray_min": 0.01, "thin_height": 0.008, "thin_ray_min": 0.004}

@@ -142,19 +142,20 @@ def test_other_settings_into_the_same_out_are_refused(objects, full_run, tmp_pat
     before = read_records(out / "rounds")
     evaluate(override(_cfg(), **{"train.pairs_per_volume": 64}), str(objects), out, scorer="antipodal")
     assert read_records(out / "rounds") == before
-    # an OUT written before detect.thin_height existed did what its off value does: resumed with it, refused with
-    # another value
+    # an OUT written before detect.thin_height existed ran the paper's search, its off value: the default's thin
+    # fallback is refused on it, naming the change, and the paper's search resumes it
     stored = json.loads((out / "config.json").read_text())
     for key in ("thin_height", "thin_ray_min"):
         del stored["config"]["detect"][key]
     (out / "config.json").write_text(json.dumps(stored))
     refused = "other settings: config.detect.thin_height (0.0 before, 0.008 now)"
     with pytest.raises(InputError, match=re.escape(refused)):
-        evaluate(override(_cfg(), **{"detect.thin_height": 0.008}), str(objects), out, scorer="antipodal")
-    evaluate(_cfg(), str(objects), out, scorer="antipodal")
+        evaluate(_cfg(), str(objects), out, scorer="antipodal")
+    paper = override(_cfg(), **{"detect.thin_height": 0.0})
+    evaluate(paper, str(objects), out, scorer="antipodal")
     assert read_records(out / "rounds") == before
     with pytest.raises(InputError, match="other settings: scorer"):
-        evaluate(_cfg(), str(objects), out, scorer="random")
+        evaluate(paper, str(objects), out, scorer="random")
     evaluate(_cfg(rounds=1), str(objects), out, scorer="random", overwrite=True)
     assert [r["index"] for r in read_records(out / "rounds")] == [0]
     assert json.loads((out / "config.json").read_text())["scorer"] == "random"

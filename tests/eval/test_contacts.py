@@ -3,12 +3,13 @@ import numpy as np
 import pytest
 import torch
 
-from cpn_data.config import PROJECT_ROOT, Config, load_config, override
+from cpn_data.config import Config, override
 from cpn_eval.contacts import sample_contacts
 from tests.eval.synthetic import box, box_sd, cube_on_table, grid_for, lying_cylinder, ring, tsdf_volume
 
 GRID = grid_for((64, 64, 48))  # 0.192 x 0.192 x 0.144 m at 3 mm, table top at z = 0
 CENTRE = (0.096, 0.096)
+PAPER = override(Config(), **{"detect.thin_height": 0.0})  # the paper's search: every ray from 1 cm
 
 
 @pytest.fixture(scope="module")
@@ -35,16 +36,16 @@ def test_pairs_cross_the_cube(cube_contacts):
     np.testing.assert_allclose((n1 * n2).sum(axis=1)[side], -1.0, atol=0.02)
 
 
-def test_thin_objects_profile_reaches_a_stick_the_default_misses():
+def test_thin_search_reaches_a_stick_the_papers_search_misses():
     """A 9 mm stick lying flat (README "Thin objects"): its width is under the paper's 1 cm ray start, so the
-    default finds no pair on it; configs/thin_objects.toml (4 mm for the vertices under 8 mm) pairs its long
+    paper's search finds no pair on it; the default's thin search (4 mm for the vertices under 8 mm) pairs its long
     sides across at the 7.5 mm layer, near its top (where the smoothed TSDF rounds its edges, so the pairs are
     narrower than the stick), and with contacts from 4 mm at its mid-height."""
     size = (0.009, 0.04, 0.009)
     centre = (CENTRE[0], CENTRE[1], size[2] / 2)
     volume = tsdf_volume([box(centre, size)], GRID)
-    assert len(sample_contacts(volume, Config())) == 0
-    thin = load_config(PROJECT_ROOT / "configs" / "thin_objects.toml")
+    assert len(sample_contacts(volume, PAPER)) == 0
+    thin = Config()
     for cfg, count, low, high in [(thin, 5, 0.0045, 0.0095), (override(thin, **{"detect.min_contact_z": 0.004}), 10,
                                                                0.0075, 0.0105)]:
         c = sample_contacts(volume, cfg)
@@ -59,15 +60,15 @@ def test_thin_objects_profile_reaches_a_stick_the_default_misses():
         assert p1[:, 2].min() >= cfg.detect.min_contact_z and p1[:, 2].max() < cfg.detect.thin_height
 
 
-def test_thin_objects_profile_keeps_short_pairs_near_the_table():
-    """A 9 mm plate standing 4 cm tall: configs/thin_objects.toml pairs it across its thickness only from its
-    vertices under detect.thin_height (8 mm); higher up, where short pairs slipped a fifth of the time in clutter
-    (README "Thin objects"), the search starts at 1 cm as by default, while a 4 mm start everywhere pairs it
+def test_thin_search_keeps_short_pairs_near_the_table():
+    """A 9 mm plate standing 4 cm tall: the thin search pairs it across its thickness only from its vertices
+    under detect.thin_height (8 mm); higher up, where short pairs slipped a fifth of the time in clutter
+    (README "Thin objects"), the search starts at 1 cm as the paper's, while a 4 mm start everywhere pairs it
     across at every height."""
     size = (0.009, 0.04, 0.04)
     centre = (CENTRE[0], CENTRE[1], size[2] / 2)
     volume = tsdf_volume([box(centre, size)], GRID)
-    thin = load_config(PROJECT_ROOT / "configs" / "thin_objects.toml")
+    thin = Config()
     c = sample_contacts(volume, thin)
     width = np.linalg.norm((c.p2 - c.p1).numpy(), axis=1)
     short = width < 0.01
@@ -82,35 +83,51 @@ def test_thin_objects_profile_keeps_short_pairs_near_the_table():
     assert len(c) > 50 and torch.linalg.norm(c.p2 - c.p1, dim=1).min() >= 0.01 - 1e-6
 
 
-def test_thin_objects_profile_changes_only_the_pairs_under_ray_min():
-    """configs/thin_objects.toml adds samples in front of the default ones: a scene of a stick, a lying
-    cylinder, a tilted box and a ring seen from above gets every pair of the default, exactly, except where a
-    thin vertex's ray crosses before 1 cm, and those pairs are the new short ones."""
+def test_thin_search_adds_thin_pairs_after_the_papers():
+    """The thin search adds samples in front of the paper's: a scene of a stick, a lying cylinder, a tilted box
+    and a ring seen from above gets every pair of the paper's search, exactly and in its order, then the thin
+    pairs: a thin vertex's crossing before 1 cm, which keeps that vertex's paper pair where it has one."""
     shapes = [box((0.05, 0.05, 0.0045), (0.009, 0.05, 0.009), yaw=0.3),
               lying_cylinder((0.13, 0.06, 0.012), 0.012, 0.06, yaw=1.0), box((0.06, 0.14, 0.015), (0.05, 0.03, 0.03),
                                                                               yaw=0.7),
               ring((0.14, 0.14, 0.006), 0.025, 0.019, 0.012)]
     volume = tsdf_volume(shapes, GRID, view="top")
-    thin_cfg = load_config(PROJECT_ROOT / "configs" / "thin_objects.toml")
-    default, thin = sample_contacts(volume, Config()), sample_contacts(volume, thin_cfg)
-
-    def by_ray(c):
-        key = np.round(c.u1.numpy(), 4)
-        return {(tuple(k), bool(level)): row for k, level, row in zip(key, c.level.numpy(), range(len(c)))}
-
-    d, s = by_ray(default), by_ray(thin)
-    short = {k for k, i in s.items() if thin.width[i] < thin_cfg.detect.ray_min}
-    assert torch.equal(thin.thin, thin.width < thin_cfg.detect.ray_min) and not default.thin.any()
-    assert len(short) >= 5 and len(default) > 200
-    assert all(k[0][2] * GRID.voxel_size + GRID.origin[2] + 0.0015 < 0.008 for k in short)  # thin vertices only
-    assert set(s) - short <= set(d)
-    assert {k for k in set(d) - set(s)} <= short  # a default pair is lost only to a short one from its vertex
-    same = sorted(set(s) - short)
-    np.testing.assert_array_equal(thin.u2.numpy()[[s[k] for k in same]], default.u2.numpy()[[d[k] for k in same]])
-    assert len(same) >= len(default) - len(short)
+    cfg = Config()
+    paper, thin = sample_contacts(volume, PAPER), sample_contacts(volume, cfg)
+    assert len(paper) > 200 and not paper.thin.any()
+    n = len(paper)
+    assert not thin.thin[:n].any() and thin.thin[n:].all() and len(thin) - n >= 5
+    for key in ("p1", "p2", "u1", "u2", "n1", "n2", "level"):
+        assert torch.equal(getattr(thin, key)[:n], getattr(paper, key)), key
+    extra = thin.subset(thin.thin)
+    assert extra.width.max() < cfg.detect.ray_min and extra.p1[:, 2].max() < cfg.detect.thin_height
     # a thin start at ray_min adds nothing
-    level = sample_contacts(volume, override(thin_cfg, **{"detect.thin_ray_min": 0.01}))
-    np.testing.assert_array_equal(level.u2.numpy(), default.u2.numpy())
+    level = sample_contacts(volume, override(cfg, **{"detect.thin_ray_min": 0.01}))
+    np.testing.assert_array_equal(level.u2.numpy(), paper.u2.numpy())
+
+
+def test_a_thin_vertex_keeps_its_papers_pair_beside_the_thin_one():
+    """A 6 mm stick 3 mm from a 2 cm block, at 1.5 mm voxels (at 3 mm the smoothing closes the gap): from the
+    stick's far side the ray leaves the stick at about 6 mm, its thin pair, and at 1 cm is inside the block, whose
+    far side is the paper's pair. Both are kept (a clutter round's first detection had such a ray, and dropping
+    its paper pair changed the random scorer's draws for every pair after it)."""
+    grid = grid_for((128, 128, 64), voxel_size=0.0015, origin=(0.0, 0.0, -0.006))
+    stick = box((0.06, 0.096, 0.0045), (0.006, 0.04, 0.009))
+    block = box((0.06 + 0.003 + 0.003 + 0.01, 0.096, 0.0045), (0.02, 0.04, 0.009))
+    volume = tsdf_volume([stick, block], grid, view="top")
+    paper, thin = sample_contacts(volume, PAPER), sample_contacts(volume, Config())
+    n = len(paper)
+    for key in ("p1", "p2", "n1", "n2", "level"):
+        assert torch.equal(getattr(thin, key)[:n], getattr(paper, key)), key
+    extra = thin.subset(thin.thin)
+    rays = {(tuple(u), bool(lv)): i for i, (u, lv) in enumerate(zip(np.round(paper.u1.numpy(), 4),
+                                                                    paper.level.numpy()))}
+    both = [(j, rays[k]) for j, k in enumerate(zip(map(tuple, np.round(extra.u1.numpy(), 4)),
+                                                   map(bool, extra.level.numpy()))) if k in rays]
+    assert len(both) >= 5
+    for j, i in both:  # the thin pair ends on the stick's side facing the block, the paper's across the block
+        assert float(extra.width[j]) < 0.01 < 0.02 < float(paper.width[i])
+        assert abs(float(extra.p2[j, 0]) - 0.063) < 0.003 and abs(float(paper.p2[i, 0]) - 0.086) < 0.003
 
 
 def test_world_and_voxel_coordinates_agree(cube_contacts):

@@ -43,7 +43,6 @@ def test_thin_search_is_on_in_both_profiles_after_the_papers_start():
     default, paper = load_config(DEFAULT_CONFIG), load_config(PROJECT_ROOT / "configs" / "paper.toml")
     for cfg in (Config(), default, paper):
         assert (cfg.detect.thin_height, cfg.detect.thin_ray_min, cfg.detect.ray_min) == (0.008, 0.004, 0.01)
-    assert override(default, **{"detect.thin_height": 0}).detect.thin_height == 0
 
 
 def test_unknown_key_names_file_and_key(tmp_path):

@@ -41,9 +41,14 @@ class ObjectsConfig:
     procedural_scale: float = 0.7  # extra scale on pybullet's random_urdfs (their raw extent is ~0.09 m)
     mm_extent: float = 2.0  # a mesh whose largest extent exceeds this (m) is taken to be in millimetres
     min_extent: float = 0.005  # smallest accepted object extent (m)
+    # A mesh's closed parts are joined into their union, convex parts grown by this much first (m), so that parts
+    # a few micrometres apart (pybullet's procedural objects) become one surface without the faces between them
+    # (cpn_data.mesh); 0 repairs the mesh as one piece and keeps those faces.
+    merge_gap: float = 2e-5
 
     def __post_init__(self):
         _positive(self, "objects", "scale", "procedural_scale", "mm_extent", "min_extent")
+        _nonnegative(self, "objects", "merge_gap")
 
 
 @dataclass(frozen=True)
@@ -552,9 +557,11 @@ def load_config(path: str | Path | None = None) -> Config:
 
 # Settings added after files of the stages were first written, each with the value that does what was done before
 # it existed (its off value). A file written before a key existed lacks it and reads as holding this value
-# (fill_added): eval-clutter into its OUT, or train --resume of its run, is not refused for the key alone. A key
+# (fill_added): eval-clutter into its OUT, label-meshes into its labels folder, or train --resume of its run, is
+# not refused for the key alone. A key
 # added with a value that changes results does not belong here.
 ADDED_SETTINGS = {
+    "objects.merge_gap": 0.0,
     "detect.thin_height": 0.0, "detect.thin_ray_min": 0.004,
     "model.pair_geometry": False, "model.pair_normals": False, "model.hand_fit": 0, "model.antialias": False,
     "model.quality_head": False,

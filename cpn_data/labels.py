@@ -16,7 +16,7 @@ import numpy as np
 from cpn_data import gripper
 from cpn_data.antipodal import label_pairs
 from cpn_data.batch import Item, run_batch, shard_items, stale_items, write_text_atomic
-from cpn_data.config import settings_diff
+from cpn_data.config import fill_added, settings_diff
 from cpn_data.errors import InputError
 from cpn_data.mesh import check_mesh, repair, subdivide
 from cpn_data.objects import ObjectSpec, load_object_mesh, resolve_objects
@@ -30,7 +30,7 @@ def label_object(spec: ObjectSpec, cfg, rng: np.random.Generator) -> ObjectLabel
     """Load, repair, subdivide and label one object. Raises InputError for a bad mesh."""
     mesh = load_object_mesh(spec)
     check_mesh(mesh, spec.source, cfg.objects.mm_extent, cfg.objects.min_extent)
-    solid, report = repair(mesh, spec.source)
+    solid, report = repair(mesh, spec.source, cfg.objects.merge_gap)
     mesh = subdivide(solid, cfg.labels.max_edge)
     pairs = label_pairs(mesh, cfg.labels, rng, cfg.gripper.width_margin)
     free = pairs["free"]
@@ -57,7 +57,7 @@ def label_settings(cfg) -> dict:
 
 def _labels_differ(path: Path, current: dict) -> list[str]:
     try:
-        return settings_diff(read_settings(path, "labels"), current, ignore=COSMETIC)
+        return settings_diff(fill_added(read_settings(path, "labels")), current, ignore=COSMETIC)
     except InputError as exc:
         return [f"unreadable ({exc})"]
 

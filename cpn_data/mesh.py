@@ -5,6 +5,15 @@ hole-filled with trimesh, then handed to manifold3d, which accepts only a
 closed, oriented 2-manifold. What manifold3d rejects is reported with its
 reason. Subdivision uses manifold3d's ``refine_to_length`` so that every edge
 ends up near ``max_edge`` and vertices are dense and roughly uniform.
+
+Many meshes are several closed parts that only touch: pybullet's procedural
+objects are unions of convex pieces a few micrometres apart. Kept as they are,
+the faces where parts meet lie inside the object, and labels sampled there, or
+rays that stop there, describe no surface a hand can touch. With a merge gap
+(``objects.merge_gap``) each part is made closed and outward on its own, a
+convex part grows by the gap (its Minkowski sum with a cube of that half-side),
+and manifold3d joins the parts into their union, which has the outer surface
+only.
 """
 from __future__ import annotations
 
@@ -42,13 +51,63 @@ def _from_manifold(m: mf.Manifold) -> trimesh.Trimesh:
                            np.asarray(out.tri_verts, dtype=np.int64), process=False)
 
 
-def repair(mesh: trimesh.Trimesh, name: str) -> tuple[mf.Manifold, dict]:
+# Unit cube corners: a convex part's Minkowski sum with a cube of half-side g is the hull of its vertices
+# moved by g times each corner.
+_CUBE_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+
+
+def _close(m: trimesh.Trimesh, name: str, report: dict) -> trimesh.Trimesh:
+    """Fill holes, then fix winding and orientation; InputError naming what stays open.
+
+    An edge of more than two faces (two parts sharing it) is not watertight either: the message counts both.
+    """
+    if not m.is_watertight:
+        trimesh.repair.fill_holes(m)
+        report["filled_holes"] = True
+    if not m.is_watertight:
+        edges = len(trimesh.grouping.group_rows(m.edges_sorted, require_count=1))
+        extra = len(m.edges_sorted) - 2 * len(m.edges_unique) + edges  # uses of edges beyond two faces
+        why = ", ".join(([f"{edges} open edges remain"] if edges else [])
+                        + ([f"{extra} edge uses beyond two faces"] if extra else []))
+        raise InputError(f"{name}: cannot repair to a watertight mesh ({why})")
+    trimesh.repair.fix_winding(m)
+    trimesh.repair.fix_inversion(m, multibody=True)
+    return m
+
+
+def _manifold(m: trimesh.Trimesh, name: str) -> mf.Manifold:
+    try:
+        solid = _to_manifold(m)
+    except Exception as exc:  # manifold3d raises for input that is not a 2-manifold
+        raise InputError(f"{name}: manifold3d rejects the repaired mesh ({exc})") from None
+    if solid.status() != mf.Error.NoError:
+        raise InputError(f"{name}: manifold3d rejects the repaired mesh ({solid.status().name})")
+    return solid
+
+
+def _grown(part: trimesh.Trimesh, gap: float) -> trimesh.Trimesh:
+    """A convex ``part`` grown by ``gap`` (m; its Minkowski sum with a cube of half-side gap); others as they are."""
+    try:
+        hull = part.convex_hull
+    except Exception:  # qhull fails on a flat part
+        return part
+    if hull.volume <= 0 or abs(part.volume) < 0.999 * hull.volume:
+        return part
+    return trimesh.convex.convex_hull((np.asarray(part.vertices)[:, None] + gap * _CUBE_CORNERS).reshape(-1, 3))
+
+
+def repair(mesh: trimesh.Trimesh, name: str, merge_gap: float = 0.0) -> tuple[mf.Manifold, dict]:
     """Make ``mesh`` a watertight, outward-oriented manifold.
 
     Steps: weld duplicate vertices, drop degenerate and duplicate faces, fill
     holes, fix winding and orientation; then build a manifold3d.Manifold.
-    Returns (manifold, report) where report says what was done; raises
-    InputError with the reason when the mesh cannot be repaired.
+    With ``merge_gap`` > 0 (m) and a mesh of several parts (connected sets
+    of faces) this is done for each part on its own, convex parts grow by the
+    gap, and the result is the parts' union (module docstring): parts closer
+    than twice the gap join and the faces between them go; a mesh of one part
+    is repaired as it is. Returns (manifold, report) where report says what
+    was done (for several parts: ``parts`` in, ``merged_parts`` out);
+    raises InputError with the reason when the mesh cannot be repaired.
     """
     report = {"input_vertices": int(len(mesh.vertices)), "input_faces": int(len(mesh.faces))}
     m = trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces), process=False)
@@ -59,18 +118,14 @@ def repair(mesh: trimesh.Trimesh, name: str) -> tuple[mf.Manifold, dict]:
     report["welded"] = bool(len(m.vertices) != report["input_vertices"])
     if len(m.faces) == 0:
         raise InputError(f"{name}: no non-degenerate triangles")
-    if not m.is_watertight:
-        trimesh.repair.fill_holes(m)
-        report["filled_holes"] = True
-    if not m.is_watertight:
-        open_edges = int(len(trimesh.grouping.group_rows(m.edges_sorted, require_count=1)))
-        raise InputError(f"{name}: cannot repair to a watertight mesh ({open_edges} open edges remain)")
-    trimesh.repair.fix_winding(m)
-    trimesh.repair.fix_inversion(m, multibody=True)
-    solid = _to_manifold(m)
-    status = solid.status()
-    if status != mf.Error.NoError:
-        raise InputError(f"{name}: manifold3d rejects the repaired mesh ({status.name})")
+    parts = m.split(only_watertight=False) if merge_gap > 0 else [m]
+    if len(parts) > 1:
+        names = [f"{name} (part {k + 1} of {len(parts)})" for k in range(len(parts))]
+        solids = [_manifold(_grown(_close(p, n, report), merge_gap), n) for p, n in zip(parts, names)]
+        solid = mf.Manifold.batch_boolean(solids, mf.OpType.Add) if len(solids) > 1 else solids[0]
+        report.update(parts=len(parts), merged_parts=len(solid.decompose()))
+    else:
+        solid = _manifold(_close(m, name, report), name)
     if solid.volume() <= 0:
         raise InputError(f"{name}: repaired mesh encloses no volume")
     return solid, report
@@ -81,8 +136,11 @@ def subdivide(solid: mf.Manifold, max_edge: float) -> trimesh.Trimesh:
 
     Vertex normals of the result (``mesh.vertex_normals``) point outward.
     """
-    mesh = _from_manifold(solid.refine_to_length(max_edge))
+    refined = _from_manifold(solid.refine_to_length(max_edge))
+    mesh = refined.copy()
     mesh.merge_vertices()
+    if not mesh.is_watertight:  # two parts of a union touching at an edge or a point share its position only
+        mesh = refined
     if not mesh.is_watertight:  # pragma: no cover - manifold output is closed
         raise InputError("subdivided mesh is not watertight")
     return mesh

@@ -64,7 +64,7 @@ def _urdf_friction(path: str) -> float | None:
 def _shape(cfg, spec: ObjectSpec, cache_dir: str) -> tuple[ObjectShape, float]:
     mesh = load_object_mesh(spec)
     try:
-        m, watertight = _from_manifold(repair(mesh, spec.name)[0]), True
+        m, watertight = _from_manifold(repair(mesh, spec.name, cfg.objects.merge_gap)[0]), True
     except InputError:  # e.g. non-manifold edges: simulate the mesh as it is, mass from its hull
         m, watertight = mesh, False
     lab = types.SimpleNamespace(object=spec.name, vertices=np.asarray(m.vertices), faces=np.asarray(m.faces))

@@ -120,3 +120,24 @@ def test_torque_test_rejects_a_thin_fin_far_from_the_body():
     np.testing.assert_array_equal(on["label"][across_body], off["label"][across_body])
     assert on["label"][across_body].sum() > 0
     assert np.linalg.norm(centre[1:]) < 1e-3  # symmetric in y and z: the centre lies on the x axis
+
+
+def test_labels_across_touching_parts_reach_the_far_side():
+    """A bar of two boxes a few micrometres apart: kept as two parts, rays stop on the faces between them."""
+    import trimesh
+
+    a, b = meshes.box((0.03, 0.06, 0.06)), meshes.box((0.03, 0.06, 0.06))
+    a.apply_translation((-0.015 - 1.5e-6, 0, 0))
+    b.apply_translation((0.015 + 1.5e-6, 0, 0))
+    bar = trimesh.util.concatenate([a, b])  # 6 x 6 x 6 cm, split at x = 0
+    for gap, inner_contacts in ((0.0, True), (2e-5, False)):
+        solid, _ = repair(bar, "bar", merge_gap=gap)
+        r = label_pairs(subdivide(solid, CFG.max_edge), CFG, np.random.default_rng(0), GRIPPER.width_margin)
+        inside = [(np.abs(p[:, 0]) < 1e-4) & (np.abs(p[:, 1:]).max(axis=1) < 0.03 - 1e-3) for p in (r["p1"], r["p2"])]
+        on_split = inside[0] | inside[1]  # a contact on the faces between the parts
+        across_x = np.abs(np.abs(r["p2"][:, 0] - r["p1"][:, 0]) - 0.06) < 1e-3
+        if inner_contacts:
+            assert on_split.sum() > 20 and across_x.sum() == 0  # every x ray stops at the split
+        else:
+            assert on_split.sum() == 0 and across_x.sum() > 20
+            assert np.abs(r["p2"]).max(axis=1).min() > 0.03 - 1e-4  # every p2 on the cube's outer faces

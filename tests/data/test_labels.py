@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from cpn_data.config import Config, LabelsConfig, override
+from cpn_data.errors import InputError
 from cpn_data.labels import label_meshes
 from cpn_data.store import read_labels
 from tests import meshes
@@ -181,3 +182,15 @@ def test_a_batch_where_every_item_fails_exits_non_zero(tmp_path):
     assert "junk: " in res.stderr
     assert "junk.stl: not an STL mesh (neither a binary STL" in failed["junk"]
     assert "noise.obj: not an OBJ mesh (not text)" in failed["noise"]
+
+
+def test_labels_made_before_the_merge_gap_read_as_gap_0(tmp_path):
+    label_meshes(CFG, "primitives", tmp_path, limit=1)
+    path = tmp_path / "labels" / "sphere_020.h5"
+    with h5py.File(path, "r+") as f:  # as a file written before objects.merge_gap existed
+        config = json.loads(f.attrs["config"])
+        del config["objects"]["merge_gap"]
+        f.attrs["config"] = json.dumps(config)
+    with pytest.raises(InputError, match=r"objects\.merge_gap \(0\.0 before, 2e-05 now\)"):
+        label_meshes(CFG, "primitives", tmp_path, limit=1)
+    assert label_meshes(override(CFG, **{"objects.merge_gap": 0.0}), "primitives", tmp_path, limit=1)["skipped"] == 1

@@ -54,3 +54,57 @@ def test_open_surface_is_rejected_with_reason():
     plane.faces = plane.faces  # a flat open patch: filling holes cannot close it into a solid
     with pytest.raises(InputError, match="plane"):
         repair(plane, "plane")
+
+
+def _two_boxes(gap: float):
+    """Two 4 x 3 x 3 cm boxes side by side along x, ``gap`` (m) apart: one 8 cm bar made of two closed parts."""
+    import trimesh
+
+    a, b = meshes.box((0.04, 0.03, 0.03)), meshes.box((0.04, 0.03, 0.03))
+    a.apply_translation((-0.02 - gap / 2, 0, 0))
+    b.apply_translation((0.02 + gap / 2, 0, 0))
+    return trimesh.util.concatenate([a, b])
+
+
+def test_parts_micrometres_apart_merge_into_their_outer_surface():
+    bar = _two_boxes(3e-6)  # as pybullet's procedural objects: convex pieces a few micrometres apart
+    kept, report_kept = repair(bar, "bar", merge_gap=0.0)
+    merged, report = repair(bar, "bar", merge_gap=2e-5)
+    outer_area = 2 * (0.08 * 0.03 * 2 + 0.03 * 0.03)  # the 8 x 3 x 3 cm bar's surface
+    assert kept.surface_area() == pytest.approx(outer_area + 2 * 0.03 * 0.03, rel=1e-4)  # both inner faces kept
+    assert len(kept.decompose()) == 2 and "parts" not in report_kept
+    assert report["parts"] == 2 and report["merged_parts"] == 1 and len(merged.decompose()) == 1
+    # the union of the parts, each grown by 20 um: the bar's surface and volume to within the gap
+    assert merged.surface_area() == pytest.approx(outer_area, rel=2e-3)
+    assert merged.volume() == pytest.approx((0.08 + 3e-6 + 4e-5) * (0.03 + 4e-5) ** 2, rel=1e-5)  # the grown bar
+    box = np.asarray(merged.bounding_box())  # (min x, y, z, max x, y, z)
+    lo, hi = box[:3], box[3:]
+    np.testing.assert_allclose(hi - lo, [0.08 + 3e-6 + 4e-5, 0.03 + 4e-5, 0.03 + 4e-5], atol=1e-6)
+
+
+def test_parts_farther_apart_than_the_gap_stay_apart():
+    merged, report = repair(_two_boxes(0.001), "apart", merge_gap=2e-5)
+    assert report["merged_parts"] == 2
+    assert merged.surface_area() == pytest.approx(2 * (0.04 * 0.03 * 4 + 2 * 0.03 * 0.03), rel=3e-3)
+
+
+def test_a_part_that_cannot_be_closed_is_named():
+    import trimesh
+
+    plane = trimesh.Trimesh([[0.1, 0, 0], [0.15, 0, 0], [0.15, 0.05, 0], [0.1, 0.05, 0.0]], [[0, 1, 2], [0, 2, 3]])
+    sphere = meshes.sphere(0.05)
+    both = trimesh.util.concatenate([sphere, plane])
+    with pytest.raises(InputError, match=r"both \(part \d of 2\): cannot repair to a watertight mesh"):
+        repair(both, "both", merge_gap=2e-5)
+
+
+def test_edges_of_more_than_two_faces_are_counted_in_the_message():
+    import trimesh
+
+    a, b = meshes.box((0.02, 0.02, 0.02)), meshes.box((0.02, 0.02, 0.02))
+    b.apply_translation((0.02, 0.02, 0.0))  # touching a along one vertical edge only
+    both = trimesh.util.concatenate([a, b])
+    with pytest.raises(InputError, match="edge uses beyond two faces"):
+        repair(both, "edge", merge_gap=0.0)
+    merged, report = repair(both, "edge", merge_gap=2e-5)  # parts closed one by one; the grown boxes overlap
+    assert report["merged_parts"] == 1 and subdivide(merged, 0.004).is_watertight

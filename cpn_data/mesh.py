@@ -122,7 +122,7 @@ def repair(mesh: trimesh.Trimesh, name: str, merge_gap: float = 0.0) -> tuple[mf
     if len(parts) > 1:
         names = [f"{name} (part {k + 1} of {len(parts)})" for k in range(len(parts))]
         solids = [_manifold(_grown(_close(p, n, report), merge_gap), n) for p, n in zip(parts, names)]
-        solid = mf.Manifold.batch_boolean(solids, mf.OpType.Add) if len(solids) > 1 else solids[0]
+        solid = mf.Manifold.batch_boolean(solids, mf.OpType.Add)
         report.update(parts=len(parts), merged_parts=len(solid.decompose()))
     else:
         solid = _manifold(_close(m, name, report), name)

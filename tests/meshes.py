@@ -15,6 +15,15 @@ def box(extents) -> trimesh.Trimesh:
     return trimesh.creation.box(extents=extents)
 
 
+def split_bar(extents, gap: float) -> trimesh.Trimesh:
+    """Two boxes of ``extents`` (m) side by side along x, ``gap`` (m) apart, centred on the origin: a bar
+    twice as long in x made of two closed parts (as pybullet's procedural objects are made of touching pieces)."""
+    a, b = box(extents), box(extents)
+    a.apply_translation((-(extents[0] + gap) / 2, 0, 0))
+    b.apply_translation(((extents[0] + gap) / 2, 0, 0))
+    return trimesh.util.concatenate([a, b])
+
+
 def soup(mesh: trimesh.Trimesh, drop_faces: int = 0) -> trimesh.Trimesh:
     """The same surface as an unwelded triangle soup (3 vertices per face), minus some faces."""
     tri = mesh.triangles[drop_faces:]

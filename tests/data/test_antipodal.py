@@ -124,12 +124,7 @@ def test_torque_test_rejects_a_thin_fin_far_from_the_body():
 
 def test_labels_across_touching_parts_reach_the_far_side():
     """A bar of two boxes a few micrometres apart: kept as two parts, rays stop on the faces between them."""
-    import trimesh
-
-    a, b = meshes.box((0.03, 0.06, 0.06)), meshes.box((0.03, 0.06, 0.06))
-    a.apply_translation((-0.015 - 1.5e-6, 0, 0))
-    b.apply_translation((0.015 + 1.5e-6, 0, 0))
-    bar = trimesh.util.concatenate([a, b])  # 6 x 6 x 6 cm, split at x = 0
+    bar = meshes.split_bar((0.03, 0.06, 0.06), 3e-6)  # 6 x 6 x 6 cm, split at x = 0
     for gap, inner_contacts in ((0.0, True), (2e-5, False)):
         solid, _ = repair(bar, "bar", merge_gap=gap)
         r = label_pairs(subdivide(solid, CFG.max_edge), CFG, np.random.default_rng(0), GRIPPER.width_margin)

@@ -56,18 +56,8 @@ def test_open_surface_is_rejected_with_reason():
         repair(plane, "plane")
 
 
-def _two_boxes(gap: float):
-    """Two 4 x 3 x 3 cm boxes side by side along x, ``gap`` (m) apart: one 8 cm bar made of two closed parts."""
-    import trimesh
-
-    a, b = meshes.box((0.04, 0.03, 0.03)), meshes.box((0.04, 0.03, 0.03))
-    a.apply_translation((-0.02 - gap / 2, 0, 0))
-    b.apply_translation((0.02 + gap / 2, 0, 0))
-    return trimesh.util.concatenate([a, b])
-
-
 def test_parts_micrometres_apart_merge_into_their_outer_surface():
-    bar = _two_boxes(3e-6)  # as pybullet's procedural objects: convex pieces a few micrometres apart
+    bar = meshes.split_bar((0.04, 0.03, 0.03), 3e-6)  # convex pieces a few micrometres apart
     kept, report_kept = repair(bar, "bar", merge_gap=0.0)
     merged, report = repair(bar, "bar", merge_gap=2e-5)
     outer_area = 2 * (0.08 * 0.03 * 2 + 0.03 * 0.03)  # the 8 x 3 x 3 cm bar's surface
@@ -83,7 +73,7 @@ def test_parts_micrometres_apart_merge_into_their_outer_surface():
 
 
 def test_parts_farther_apart_than_the_gap_stay_apart():
-    merged, report = repair(_two_boxes(0.001), "apart", merge_gap=2e-5)
+    merged, report = repair(meshes.split_bar((0.04, 0.03, 0.03), 0.001), "apart", merge_gap=2e-5)
     assert report["merged_parts"] == 2
     assert merged.surface_area() == pytest.approx(2 * (0.04 * 0.03 * 4 + 2 * 0.03 * 0.03), rel=3e-3)
 

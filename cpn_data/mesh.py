@@ -13,7 +13,9 @@ rays that stop there, describe no surface a hand can touch. With a merge gap
 (``objects.merge_gap``) each part is made closed and outward on its own, a
 convex part grows by the gap (its Minkowski sum with a cube of that half-side),
 and manifold3d joins the parts into their union, which has the outer surface
-only.
+only. Two kinds of part that do not close on their own are mended there: a
+sheet of faces with no volume (a stray triangle, a face split off its piece)
+is dropped, and a convex part with a hole is closed by its convex hull.
 """
 from __future__ import annotations
 
@@ -54,6 +56,9 @@ def _from_manifold(m: mf.Manifold) -> trimesh.Trimesh:
 # Unit cube corners: a convex part's Minkowski sum with a cube of half-side g is the hull of its vertices
 # moved by g times each corner.
 _CUBE_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+# A part of a several-part mesh whose vertices lie within this distance (m) of one plane has no volume; one whose
+# vertices lie within it of their convex hull's surface is convex.
+_FLAT_TOL = 1e-6
 
 
 def _close(m: trimesh.Trimesh, name: str, report: dict) -> trimesh.Trimesh:
@@ -73,6 +78,25 @@ def _close(m: trimesh.Trimesh, name: str, report: dict) -> trimesh.Trimesh:
     trimesh.repair.fix_winding(m)
     trimesh.repair.fix_inversion(m, multibody=True)
     return m
+
+
+def _close_part(part: trimesh.Trimesh, name: str, report: dict) -> trimesh.Trimesh | None:
+    """One part of a several-part mesh, closed as by :func:`_close`; where that fails, None for a sheet of
+    faces with no volume (dropped) and the convex hull of a convex part with a hole; else its InputError."""
+    try:
+        return _close(part, name, report)
+    except InputError:
+        v = np.asarray(part.vertices)
+        if len(v) < 4 or np.linalg.svd(v - v.mean(axis=0), compute_uv=False)[-1] <= _FLAT_TOL:
+            report["dropped_flat_parts"] = report.get("dropped_flat_parts", 0) + 1
+            return None
+        hull = trimesh.convex.convex_hull(v)
+        offsets = (hull.face_normals * hull.triangles[:, 0]).sum(axis=1)  # (H,) the hull's planes n . x = offset
+        inside = (offsets[:, None] - hull.face_normals @ v.T).min(axis=0)  # (V,) each vertex's depth in the hull, m
+        if inside.max() > _FLAT_TOL:  # a vertex off the hull's surface: the part is not convex
+            raise
+        report["hull_closed_parts"] = report.get("hull_closed_parts", 0) + 1
+        return hull
 
 
 def _manifold(m: trimesh.Trimesh, name: str) -> mf.Manifold:
@@ -105,7 +129,9 @@ def repair(mesh: trimesh.Trimesh, name: str, merge_gap: float = 0.0) -> tuple[mf
     of faces) this is done for each part on its own, convex parts grow by the
     gap, and the result is the parts' union (module docstring): parts closer
     than twice the gap join and the faces between them go; a mesh of one part
-    is repaired as it is. Returns (manifold, report) where report says what
+    is repaired as it is; a part that stays open is dropped if it is a flat
+    sheet and closed by its hull if it is convex (``dropped_flat_parts``,
+    ``hull_closed_parts``). Returns (manifold, report) where report says what
     was done (for several parts: ``parts`` in, ``merged_parts`` out);
     raises InputError with the reason when the mesh cannot be repaired.
     """
@@ -121,8 +147,10 @@ def repair(mesh: trimesh.Trimesh, name: str, merge_gap: float = 0.0) -> tuple[mf
     parts = m.split(only_watertight=False) if merge_gap > 0 else [m]
     if len(parts) > 1:
         names = [f"{name} (part {k + 1} of {len(parts)})" for k in range(len(parts))]
-        solids = [_manifold(_grown(_close(p, n, report), merge_gap), n) for p, n in zip(parts, names)]
-        solid = mf.Manifold.batch_boolean(solids, mf.OpType.Add)
+        closed = [(c, n) for c, n in ((_close_part(p, n, report), n) for p, n in zip(parts, names)) if c is not None]
+        if not closed:
+            raise InputError(f"{name}: every part is a sheet of faces with no volume")
+        solid = mf.Manifold.batch_boolean([_manifold(_grown(c, merge_gap), n) for c, n in closed], mf.OpType.Add)
         report.update(parts=len(parts), merged_parts=len(solid.decompose()))
     else:
         solid = _manifold(_close(m, name, report), name)

@@ -78,14 +78,56 @@ def test_parts_farther_apart_than_the_gap_stay_apart():
     assert merged.surface_area() == pytest.approx(2 * (0.04 * 0.03 * 4 + 2 * 0.03 * 0.03), rel=3e-3)
 
 
+def _open_sphere(dent: bool):
+    """An icosphere of 5 cm with the five faces round one vertex cut out (a hole that filling cannot close);
+    ``dent`` pushes another vertex in, so that the part is not convex."""
+    import trimesh
+
+    s = meshes.sphere(0.05)
+    v = s.vertices.copy()
+    if dent:
+        v[0] *= 0.3
+    cut = trimesh.Trimesh(v, np.delete(s.faces, np.where((s.faces == 5).any(axis=1))[0], axis=0), process=False)
+    cut.remove_unreferenced_vertices()
+    return cut
+
+
+def _plane(x0: float):
+    import trimesh
+
+    return trimesh.Trimesh([[x0, 0, 0], [x0 + 0.05, 0, 0], [x0 + 0.05, 0.05, 0], [x0, 0.05, 0.0]], [[0, 1, 2], [0, 2, 3]])
+
+
 def test_a_part_that_cannot_be_closed_is_named():
     import trimesh
 
-    plane = trimesh.Trimesh([[0.1, 0, 0], [0.15, 0, 0], [0.15, 0.05, 0], [0.1, 0.05, 0.0]], [[0, 1, 2], [0, 2, 3]])
-    sphere = meshes.sphere(0.05)
-    both = trimesh.util.concatenate([sphere, plane])
+    both = trimesh.util.concatenate([_open_sphere(dent=True), meshes.box((0.02, 0.02, 0.02))])
     with pytest.raises(InputError, match=r"both \(part \d of 2\): cannot repair to a watertight mesh"):
         repair(both, "both", merge_gap=2e-5)
+    with pytest.raises(InputError, match="every part is a sheet of faces with no volume"):
+        repair(trimesh.util.concatenate([_plane(0.1), _plane(0.2)]), "sheets", merge_gap=2e-5)
+
+
+def test_a_flat_sheet_part_is_dropped():
+    import trimesh
+
+    sphere = meshes.sphere(0.05)
+    merged, report = repair(trimesh.util.concatenate([sphere, _plane(0.1)]), "fin", merge_gap=2e-5)
+    assert report["dropped_flat_parts"] == 1 and report["merged_parts"] == 1
+    # the sphere alone, grown by the gap (its Minkowski sum with a cube of half-side 20 um)
+    assert sphere.volume < merged.volume() < sphere.volume + sphere.area * 2e-5 * 3 ** 0.5
+
+
+def test_a_convex_part_with_a_hole_is_closed_by_its_hull():
+    import trimesh
+
+    cut = _open_sphere(dent=False)
+    box = meshes.box((0.02, 0.02, 0.02))
+    box.apply_translation((0.05, 0, 0))  # apart from the sphere: two solids
+    merged, report = repair(trimesh.util.concatenate([cut, box]), "cut", merge_gap=2e-5)
+    assert report["hull_closed_parts"] == 1 and report["merged_parts"] == 2
+    hull = cut.convex_hull  # the sphere less the vertex of the cut
+    assert hull.volume + 0.02 ** 3 < merged.volume() < hull.volume + 0.02 ** 3 + (hull.area + box.area) * 2e-5 * 3 ** 0.5
 
 
 def test_edges_of_more_than_two_faces_are_counted_in_the_message():

@@ -6,6 +6,7 @@ tests can call it without the CLI.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -20,7 +21,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 ConfigOpt = Annotated[Optional[Path], typer.Option("--config", help="TOML profile (default configs/default.toml).")]
 WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="Local worker processes.")]
 ShardOpt = Annotated[Optional[str], typer.Option("--shard", help="Run only shard I of N ('I/N').")]
-SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed; item k uses default_rng([seed, k]).")]
+SeedOpt = Annotated[int, typer.Option("--seed", min=0, help="Random seed; item k uses default_rng([seed, k]).")]
 ObjectsOpt = Annotated[str, typer.Option("--objects", help="Built-in set (primitives, procedural, "
                                           "procedural-train, procedural-test) or a folder of meshes/URDFs.")]
 
@@ -254,7 +255,8 @@ def eval_clutter_cmd(
                                  key: rounds})
         if scorer == "cpn" and checkpoint is None:
             checkpoint = DEFAULT_CHECKPOINT
-        results = evaluate(cfg, objects, out, scorer=scorer, checkpoint=checkpoint if scorer == "cpn" else None,
+        results = evaluate(cfg, objects, _folder(out, "--out"), scorer=scorer,
+                           checkpoint=checkpoint if scorer == "cpn" else None,
                            device=_device(device), noise_on=noise, single=single, open_loop=open_loop,
                            workers=workers, shard=parse_shard(shard), seed=seed, overwrite=overwrite)
     except (CpnError, OSError) as exc:
@@ -268,12 +270,29 @@ def eval_clutter_cmd(
     typer.echo(f"GSR {s['gsr']}  DR {s['dr']}  ({s['attempts']} attempts, {s['rounds']} rounds, {pace}) "
                f"-> {Path(out) / 'results.json'}")
     failed = s["failed_items"]
+    if failed and results["rounds"]:
+        typer.echo(f"warning: {len(failed)} round(s) failed, first: {next(iter(failed.values()))}; every reason is "
+                   f"in {Path(out) / 'results.json'}", err=True)
     if failed and not results["rounds"]:
         _all_failed(len(failed), f"first: {next(iter(failed.values()))}; every reason is in {Path(out) / 'results.json'}")
 
 
-def main() -> None:  # pragma: no cover
-    app()
+def main(argv: Optional[list[str]] = None) -> None:
+    """The ``cpn`` entry point (``argv``: the arguments, default ``sys.argv[1:]``): ``app``, with a usage
+    mistake (an unknown option, a value out of range, a missing option) as one line on stderr too, exit 2."""
+    try:
+        code = app(args=argv, prog_name="cpn", standalone_mode=False)
+    except typer.Abort:
+        typer.echo("aborted", err=True)
+        sys.exit(1)
+    except typer.TyperException as exc:  # the command line's own errors (a ClickException)
+        if type(exc).__name__ == "NoArgsIsHelpError":  # `cpn` or a group alone: its help
+            typer.echo(exc.format_message(), err=True)
+        else:
+            where = f"{exc.ctx.command_path}: " if getattr(exc, "ctx", None) is not None else ""
+            typer.echo(f"error: {where}{exc.format_message()}", err=True)
+        sys.exit(getattr(exc, "exit_code", 2))
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cpn_data.errors import CpnError
+from cpn_data.errors import CpnError, InputError
 from cpn_data.grid import Grid
 from cpn_data.scene_labels import NEGATIVE_KINDS, negative_kinds
 from cpn_data.store import read_scene
@@ -212,6 +212,8 @@ def show_scene(path, out_dir, labels_dir=None) -> list[Path]:
 
     matplotlib.use("Agg")
     path = Path(path)
+    if labels_dir is not None and not Path(labels_dir).is_dir():  # given, unlike the recorded one: a mistake
+        raise InputError(f"--labels {labels_dir}: not a folder")
     sc = read_scene(path, depth=True)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

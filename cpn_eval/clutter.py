@@ -335,6 +335,11 @@ def _check_settings(out: Path, folder: str, settings: dict, overwrite: bool) -> 
     try:
         stored = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
+        stored = None
+    if not isinstance(stored, dict):
+        if not overwrite:
+            raise InputError(f"{path}: unreadable (not the JSON object eval-clutter writes), so the records in "
+                             f"{records} cannot be checked; pass --overwrite to redo them, or pick another --out")
         stored = {}
     if isinstance(stored.get("config"), dict):  # an OUT from before a setting existed did what its off value does
         stored["config"] = fill_added(stored["config"])
@@ -354,7 +359,13 @@ def read_records(folder: Path) -> list[dict]:
     for path in sorted(Path(folder).glob(f"*{ROUND_SUFFIX}")):
         if path.name in ("summary.json", "config.json"):
             continue
-        records.append(json.loads(path.read_text()))
+        try:
+            record = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path}: damaged record ({exc}); delete it to run that round again") from None
+        if not isinstance(record, dict) or not isinstance(record.get("index"), int):
+            raise InputError(f"{path}: not a record of eval-clutter (no index); delete it to run that round again")
+        records.append(record)
     return sorted(records, key=lambda r: r["index"])
 
 

@@ -34,7 +34,7 @@ from cpn_data import camera
 from cpn_data.errors import InputError
 from cpn_data.geometry import make_transform, random_rotation
 from cpn_data.grid import Grid
-from cpn_data.mesh import _from_manifold, repair
+from cpn_data.mesh import _from_manifold, check_mesh, repair
 from cpn_data.objects import ObjectSpec, load_object_mesh
 from cpn_data.scenes import object_shape, settle_scene
 from cpn_data.simulation import ObjectShape, World
@@ -62,7 +62,10 @@ def _urdf_friction(path: str) -> float | None:
 
 @functools.lru_cache(maxsize=512)
 def _shape(cfg, spec: ObjectSpec, cache_dir: str) -> tuple[ObjectShape, float]:
+    """The object's simulated shape and friction; InputError naming its source for the meshes label-meshes
+    rejects before repair (non-finite vertices, a size that looks like millimetres or is too small)."""
     mesh = load_object_mesh(spec)
+    check_mesh(mesh, spec.source, cfg.objects.mm_extent, cfg.objects.min_extent)
     try:
         m, watertight = _from_manifold(repair(mesh, spec.name, cfg.objects.merge_gap)[0]), True
     except InputError:  # e.g. non-manifold edges: simulate the mesh as it is, mass from its hull

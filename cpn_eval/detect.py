@@ -88,8 +88,15 @@ def detect_file(cfg, scene_path, out_json, volume: str | None = None, scorer: st
     """
     scene_path, out_json = Path(scene_path), Path(out_json)
     for option, path in (("--out", out_json), ("--png", png)):
-        if path is not None and Path(path).is_dir():
+        if path is None:
+            continue
+        path = Path(path)
+        if path.is_dir():
             raise InputError(f"{option} {path}: is a folder; give the name of the file to write")
+        if path.exists() and path.resolve() == scene_path.resolve():
+            raise InputError(f"{option} {path}: is the scene file itself; give another name to write")
+        if any(p.exists() and not p.is_dir() for p in path.parents):
+            raise InputError(f"{option} {path}: a folder on its path is a file")
     name, key = resolve_volume(scene_path, volume)
     tsdf, _, _, grid = read_scene_volume(scene_path, key)
     vol = Volume.from_arrays(tsdf, grid["origin"], grid["voxel_size"], grid["truncation"])

@@ -155,6 +155,8 @@ class SceneVolumes(Dataset):
                              "like the other scenes")
         if len(pos) + len(neg) == 0:
             raise InputError(f"{path}: scene has no contact pairs")
+        if not (np.isfinite(volume).all() and np.isfinite(pos).all() and np.isfinite(neg).all()):
+            raise InputError(f"{path}: tsdf/{n} or its contact pairs hold NaN or inf")
         rng = np.random.default_rng([self.seed, self.epoch, idx])
         if self.pairs_per_volume is None:  # every labelled pair (validation at the data's class balance)
             pairs = np.concatenate([pos, neg]).astype(np.float32)

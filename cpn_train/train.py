@@ -88,7 +88,11 @@ def _set_rng_state(state: dict) -> None:
 def _metric_rows(path: Path) -> list[dict]:
     """Rows of metrics.jsonl; a line cut short by a killed run is dropped (the epoch is redone)."""
     rows = []
-    for line in path.read_text().splitlines():
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a metrics log (not UTF-8 text); move it away to train this run again") from None
+    for line in text.splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
@@ -96,6 +100,16 @@ def _metric_rows(path: Path) -> list[dict]:
         if isinstance(row, dict) and "epoch" in row:
             rows.append(row)
     return rows
+
+
+def _loader_error(exc: CpnError) -> CpnError:
+    """``exc`` as one line: a CpnError raised in a DataLoader worker process (a bad scene found while loading it)
+    comes back with the worker's traceback in its message, whose last line is the error itself."""
+    text = str(exc).strip()
+    if "DataLoader worker" not in text:
+        return exc
+    last = text.splitlines()[-1]  # "cpn_data.errors.InputError: <message>"
+    return type(exc)(last.split(": ", 1)[1] if ": " in last else last)
 
 
 def weights_digest(model: torch.nn.Module) -> str:
@@ -358,11 +372,15 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
                 quality = batch["quality"].to(dev, non_blocking=True) if "quality" in batch else None
                 loss, logits = step_loss(net, tsdf, pairs, targets, _hand_fit(batch, dev), pos_weight, which,
                                          tc.consistency, amp_dtype, quality, tc.quality_loss)
+                value = loss.item()
+                if not np.isfinite(value):  # stop before the weights take it: the checkpoints keep the last epoch
+                    raise CpnError(f"training diverged: loss {value} in epoch {epoch + 1}; {run} keeps the "
+                                   f"checkpoints of the epochs before it (try a lower train.lr)")
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()
                 scaler.step(optimizer)
                 scaler.update()
-                loss_sum += loss.item() * len(tsdf)
+                loss_sum += value * len(tsdf)
                 correct += int(((logits > 0) == (labels > 0.5)).sum())
                 seen += len(tsdf)
                 bar.set_postfix(loss=f"{loss_sum / seen:.4f}")
@@ -407,6 +425,8 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
                 "train_scenes": len(train_files), "val_scenes": len(val_files), "train_samples": len(train_set),
                 "val_samples": len(val_set), "device": str(dev), "world_size": world, "rank": rank,
                 "weights_sha256": weights_digest(net), "seconds": round(time.perf_counter() - t_start, 2)}
+    except CpnError as exc:
+        raise _loader_error(exc) from None
     finally:
         if own_group:
             dist.destroy_process_group()

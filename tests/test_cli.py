@@ -61,3 +61,34 @@ def test_non_finite_and_huge_config_values_give_one_line(tmp_path):
         res = runner.invoke(app, ["label-meshes", "--objects", "primitives", "--out", str(tmp_path), "--config",
                                   str(bad)])
         assert res.exit_code == 2 and f"{bad}: " in res.output and message in res.output, res.output
+
+
+def test_usage_mistakes_are_one_line_from_the_entry_point(tmp_path, capsys):
+    import pytest
+
+    from cli import main
+
+    for args, message in ([["label-meshes", "--objects", "primitives", "--out", str(tmp_path), "--workers", "0"],
+                           "error: cpn label-meshes: Invalid value for '--workers'"],
+                          [["label-meshes", "--objects", "primitives", "--out", str(tmp_path), "--seed", "-1"],
+                           "error: cpn label-meshes: Invalid value for '--seed'"],
+                          [["label-meshes", "--objects", "primitives"], "error: cpn label-meshes: Missing option '--out'"],
+                          [["detect", "x.h5", "--no-such"], "error: cpn detect: No such option: --no-such"]):
+        with pytest.raises(SystemExit) as stop:
+            main(args)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and err.startswith(message) and len(err.strip().splitlines()) == 1, err
+    with pytest.raises(SystemExit) as stop:  # a command's own errors keep their line and exit code
+        main(["objects", str(tmp_path / "none")])
+    assert stop.value.code == 2 and "not a built-in set" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        main(["objects", "--help"])
+    assert stop.value.code == 0 and "Usage" in capsys.readouterr().out
+
+
+def test_a_binary_config_file_is_one_line(tmp_path):
+    binary = tmp_path / "model.pt"
+    binary.write_bytes(b"\x80\x02\xff\xfe" * 64)  # e.g. a checkpoint given as --config
+    res = runner.invoke(app, ["label-meshes", "--objects", "primitives", "--out", str(tmp_path / "o"), "--config",
+                              str(binary)])
+    assert res.exit_code == 2 and f"{binary}: not a TOML file (not UTF-8 text)" in res.output, res.output

@@ -2,6 +2,7 @@
 import hashlib
 import json
 
+import h5py
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -280,7 +281,12 @@ def test_show_scene_finds_the_labels_from_another_folder_and_says_what_it_cannot
     res = runner.invoke(app, ["show-scene", str(scene), "--out", "png"])
     assert res.exit_code == 0 and "warning" not in res.stderr, res.output
     res = runner.invoke(app, ["show-scene", str(scene), "--out", "png", "--labels", "nowhere"])
-    assert res.exit_code == 0 and "labels folder nowhere not found" in res.stderr
+    assert res.exit_code == 2 and "error: --labels nowhere: not a folder" in res.output  # a given folder must exist
+    stats = dict(store.read_scene(scene).stats, labels_dir=str(tmp_path / "moved"))  # the recorded one is gone
+    with h5py.File(scene, "r+") as f:
+        f.attrs["stats"] = json.dumps(stats)
+    res = runner.invoke(app, ["show-scene", str(scene), "--out", "png"])
+    assert res.exit_code == 0 and "moved not found (pass --labels)" in res.stderr
     assert "the colour and depth columns of scene_000000_views.png left blank" in res.stderr
     bad = tmp_path / "bad_labels"
     bad.mkdir()

@@ -190,3 +190,37 @@ def test_cli_exits_1_when_every_round_failed(objects, tmp_path, monkeypatch):
     assert "all 2 item(s) failed" in res.output and "the simulation would not start" in res.output
     results = json.loads((tmp_path / "o" / "results.json").read_text())
     assert results["rounds"] == [] and len(results["summary"]["failed_items"]) == 2
+
+
+def test_damaged_records_and_outputs_are_named(objects, full_run, tmp_path):
+    import shutil
+
+    from cpn_data.errors import InputError
+
+    out = tmp_path / "copy"
+    shutil.copytree(full_run[0], out)
+    record = out / "rounds" / "round_000001.json"
+    for text, message in (("{cut sh", "round_000001.json: damaged record"),
+                          ('{"x": 1}', "round_000001.json: not a record of eval-clutter")):
+        record.write_text(text)
+        with pytest.raises(InputError, match=re.escape(message) + ".*delete it to run that round again"):
+            evaluate(_cfg(), str(objects), out, scorer="antipodal")
+    (out / "config.json").write_text("[1]")
+    with pytest.raises(InputError, match=r"config.json: unreadable .* pass --overwrite"):
+        evaluate(_cfg(), str(objects), out, scorer="antipodal")
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    res = CliRunner().invoke(app, ["eval-clutter", "--objects", str(objects), "--out", str(a_file)])
+    assert res.exit_code == 2 and f"--out {a_file}: is a file; give a folder" in res.output, res.output
+
+
+def test_a_mesh_label_meshes_rejects_fails_its_rounds_by_name(tmp_path):
+    folder = tmp_path / "objects"
+    folder.mkdir()
+    mm = box([0.04, 0.04, 0.04])
+    mm.apply_scale(1000.0)  # a 40 mm cube written in millimetres
+    write_obj(mm, folder / "cube_mm.obj")
+    res = CliRunner().invoke(app, ["eval-clutter", "--objects", str(folder), "--out", str(tmp_path / "o"),
+                                   "--robot", "hand", "--scorer", "random", "--rounds", "1", "--num-objects", "1"])
+    assert res.exit_code == 1, res.output
+    assert "cube_mm.obj: largest extent 40.0 m looks like millimetres" in res.output

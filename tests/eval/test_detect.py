@@ -104,6 +104,17 @@ def test_bad_checkpoints_and_outputs_give_one_line(scene, tmp_path):
         assert not out.exists()
     res = runner.invoke(app, ["detect", str(scene), "--out", str(tmp_path), "--scorer", "random"])
     assert res.exit_code == 2 and f"--out {tmp_path}: is a folder" in res.output
+    # outputs that would overwrite the scene or cannot be made are refused before anything is written
+    before = scene.read_bytes()
+    res = runner.invoke(app, ["detect", str(scene), "--out", str(scene), "--scorer", "random"])
+    assert res.exit_code == 2 and f"--out {scene}: is the scene file itself" in res.output
+    assert scene.read_bytes() == before
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    res = runner.invoke(app, ["detect", str(scene), "--out", str(out), "--png", str(a_file / "g.png"),
+                              "--scorer", "random"])
+    assert res.exit_code == 2 and f"--png {a_file / 'g.png'}: a folder on its path is a file" in res.output
+    assert not out.exists()
 
 
 def test_command(scene, tmp_path):

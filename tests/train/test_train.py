@@ -359,3 +359,46 @@ def test_two_views_need_a_square_grid_and_consistency_needs_two_views(tmp_path):
         tiny_config(consistency=1.0)
     with pytest.raises(ConfigError, match="train.symmetry_views must be 1 or 2, got 3"):
         tiny_config(symmetry_views=3)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_scene_with_nan_is_one_line_naming_it(tmp_path, workers):
+    import h5py
+    import numpy as np
+
+    paths = write_scenes(tmp_path / "data", 3)
+    with h5py.File(paths[2], "r+") as f:  # one voxel of one volume
+        volume = f["tsdf"][sorted(f["tsdf"])[0]]
+        values = volume[()]
+        values[2, 2, 2] = np.nan
+        volume[...] = values
+    cfg = tiny_config(epochs=1, num_workers=workers, val_fraction=0.0)
+    with pytest.raises(InputError) as err:  # from a DataLoader worker too, without the worker's traceback
+        train(cfg, tmp_path / "data", tmp_path / "run", device="cpu")
+    assert str(err.value) == f"{paths[2]}: tsdf/{sorted(h5py.File(paths[2])['tsdf'])[0]} or its contact pairs hold NaN or inf"
+
+
+def test_a_diverging_loss_stops_the_run_before_the_weights_take_it(scenes, tmp_path, monkeypatch):
+    from cpn_train import train as train_module
+
+    def nan_loss(*args, **kwargs):
+        loss, logits = step_loss(*args, **kwargs)
+        return loss * float("nan"), logits
+
+    cfg = tiny_config(epochs=2)
+    train(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, epochs=1)), scenes, tmp_path / "run",
+          device="cpu")
+    kept = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    monkeypatch.setattr(train_module, "step_loss", nan_loss)
+    with pytest.raises(CpnError, match=r"training diverged: loss nan in epoch 2; .*run keeps the checkpoints"):
+        train(cfg, scenes, tmp_path / "run", resume=True, device="cpu")
+    last = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert last["epoch"] == 1 and all(torch.equal(last["model"][k], v) for k, v in kept["model"].items())
+
+
+def test_resume_with_a_binary_metrics_log_is_one_line(scenes, tmp_path):
+    cfg = tiny_config(epochs=1)
+    train(cfg, scenes, tmp_path / "run", device="cpu")
+    (tmp_path / "run" / "metrics.jsonl").write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(InputError, match=r"metrics.jsonl: not a metrics log \(not UTF-8 text\)"):
+        train(tiny_config(epochs=2), scenes, tmp_path / "run", resume=True, device="cpu")

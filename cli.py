@@ -43,6 +43,12 @@ def _config(path: Optional[Path], **settings) -> Config:
     return override(load_config(path), **settings)
 
 
+def _unused_checkpoint(scorer: str, checkpoint: Optional[Path]) -> None:
+    """Say so on stderr when --checkpoint is given to a scorer that does not read it."""
+    if checkpoint is not None and scorer != "cpn":
+        typer.echo(f"warning: --checkpoint {checkpoint} is not used: only --scorer cpn reads it", err=True)
+
+
 def _all_failed(count: int, where: str) -> None:
     """Exit 1: a batch made nothing because every one of its ``count`` items failed (reasons in ``where``)."""
     typer.echo(f"error: all {count} item(s) failed, nothing was made ({where})", err=True)
@@ -146,6 +152,7 @@ def detect_cmd(
     """Detect grasps on one TSDF of a scene file and write them as grasps JSON."""
     from cpn_eval.detect import detect_file
 
+    _unused_checkpoint(scorer, checkpoint)
     try:
         summary = detect_file(_config(config), scene, out, volume=volume, scorer=scorer, checkpoint=checkpoint,
                               png=png, device=device, seed=seed, tray=tray)
@@ -249,6 +256,7 @@ def eval_clutter_cmd(
     from cpn_eval.detect import DEFAULT_CHECKPOINT, _device
     from cpn_eval.eval_metrics import table
 
+    _unused_checkpoint(scorer, checkpoint)
     try:
         key = "eval.single_trials" if single else "eval.rounds"
         cfg = _config(config, **{"eval.robot": robot, "eval.mode": mode, "eval.num_objects": _counts(num_objects),

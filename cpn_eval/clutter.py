@@ -387,6 +387,9 @@ def evaluate(cfg, objects: str, out, scorer: str = "antipodal", checkpoint=None,
     specs = resolve_objects(cfg, objects)
     if not specs:
         raise InputError(f"--objects {objects}: no objects")
+    if open_loop and e.robot != "arm":
+        raise InputError("--open-loop is a way of running the arm (plan once from the make-scenes views): "
+                         "it needs --robot arm")
     # an unknown scorer or a missing or broken checkpoint is one error now, not a failed record per round
     make_scorer(scorer, checkpoint, "cpu", seed, cfg)
     if noise_on is None:

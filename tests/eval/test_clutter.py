@@ -129,6 +129,12 @@ def test_cli_bad_option_is_one_line(objects, tmp_path):
     assert res.exit_code == 2
     assert "eval.robot must be arm or hand" in res.output
     assert "Traceback" not in res.output
+    res = CliRunner().invoke(app, ["eval-clutter", "--objects", str(objects), "--out", str(tmp_path / "o"),
+                                   "--robot", "hand", "--open-loop", "--scorer", "random", "--checkpoint", "x.pt"])
+    assert res.exit_code == 2 and "--open-loop is a way of running the arm" in res.output and "needs --robot arm" \
+        in res.output
+    assert "warning: --checkpoint x.pt is not used: only --scorer cpn reads it" in res.output
+    assert not (tmp_path / "o").exists()
 
 
 def test_other_settings_into_the_same_out_are_refused(objects, full_run, tmp_path):

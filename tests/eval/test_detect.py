@@ -123,6 +123,10 @@ def test_command(scene, tmp_path):
                               "--device", "cpu"])
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout[res.stdout.index("{"):])["grasps"] == len(json.loads(out.read_text())["grasps"])
+    assert "warning" not in res.stderr
+    res = runner.invoke(app, ["detect", str(scene), "--out", str(out), "--scorer", "antipodal", "--volume", "tsdf/2",
+                              "--checkpoint", str(tmp_path / "x.pt")])
+    assert res.exit_code == 0 and f"--checkpoint {tmp_path / 'x.pt'} is not used" in res.stderr
     for args, message in ([["--volume", "tsdf/9"], "no volume 'tsdf/9'"],
                           [["--scorer", "cpn", "--checkpoint", str(tmp_path / "x.pt")], "checkpoint not found"],
                           [["--scorer", "nope"], "unknown scorer"],

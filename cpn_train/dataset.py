@@ -157,6 +157,9 @@ class SceneVolumes(Dataset):
             raise InputError(f"{path}: scene has no contact pairs")
         if not (np.isfinite(volume).all() and np.isfinite(pos).all() and np.isfinite(neg).all()):
             raise InputError(f"{path}: tsdf/{n} or its contact pairs hold NaN or inf")
+        for pairs in (pos, neg):  # continuous voxel coordinates: a contact lies in the grid, at most a voxel out
+            if len(pairs) and ((pairs < -1).any() or (pairs > np.asarray(volume.shape, dtype=np.float32)).any()):
+                raise InputError(f"{path}: contact pairs of tsdf/{n} lie outside its {list(volume.shape)} grid")
         rng = np.random.default_rng([self.seed, self.epoch, idx])
         if self.pairs_per_volume is None:  # every labelled pair (validation at the data's class balance)
             pairs = np.concatenate([pos, neg]).astype(np.float32)

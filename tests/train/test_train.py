@@ -378,6 +378,21 @@ def test_a_scene_with_nan_is_one_line_naming_it(tmp_path, workers):
     assert str(err.value) == f"{paths[2]}: tsdf/{sorted(h5py.File(paths[2])['tsdf'])[0]} or its contact pairs hold NaN or inf"
 
 
+def test_a_scene_with_pairs_outside_its_grid_is_named(tmp_path):
+    import h5py
+
+    paths = write_scenes(tmp_path / "data", 3)
+    with h5py.File(paths[0], "r+") as f:  # every pair of the file moved far out (e.g. world metres, not voxels)
+        for name in [k for k in f["pairs"] if isinstance(f["pairs"][k], h5py.Dataset)]:
+            f["pairs"][name][...] = f["pairs"][name][()] + 1e6
+        groups = [f"pairs/{k}" for k in f["pairs"] if isinstance(f["pairs"][k], h5py.Group)]
+        for group in groups:
+            for name in f[group]:
+                f[group][name][...] = f[group][name][()] + 1e6
+    with pytest.raises(InputError, match=r"scene_000.h5: contact pairs of tsdf/\d+ lie outside its \[.*\] grid"):
+        train(tiny_config(epochs=1, val_fraction=0.0), tmp_path / "data", tmp_path / "run", device="cpu")
+
+
 def test_a_diverging_loss_stops_the_run_before_the_weights_take_it(scenes, tmp_path, monkeypatch):
     from cpn_train import train as train_module
 

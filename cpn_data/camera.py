@@ -15,8 +15,8 @@ column-major matrices) for ``pybullet.getCameraImage``.
 from __future__ import annotations
 
 import numpy as np
-import pybullet
 
+from cpn_data.bullet import pybullet
 from cpn_data.geometry import invert_transform, normalize, transform_points
 
 # Two directions whose cross product is shorter than this are taken as parallel in look_at.

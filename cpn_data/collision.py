@@ -22,11 +22,9 @@ when the coacd package is installed.
 """
 from __future__ import annotations
 
-import contextlib
 import fcntl
 import hashlib
 import os
-import sys
 import tempfile
 from pathlib import Path
 
@@ -46,20 +44,6 @@ def _key(vertices: np.ndarray, faces: np.ndarray, settings: dict) -> str:
     h.update(np.ascontiguousarray(faces, dtype=np.int32).tobytes())
     h.update(f"v{CACHE_VERSION} {sorted(settings.items())}".encode())
     return h.hexdigest()
-
-
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Silence C-level stdout (V-HACD prints progress bars)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    with open(os.devnull, "w") as null:
-        os.dup2(null.fileno(), 1)
-        try:
-            yield
-        finally:
-            os.dup2(saved, 1)
-            os.close(saved)
 
 
 def convex_parts(vertices: np.ndarray, faces: np.ndarray, method: str = "vhacd", convex_ratio: float = 0.97,
@@ -85,12 +69,12 @@ def convex_parts(vertices: np.ndarray, faces: np.ndarray, method: str = "vhacd",
         parts = [trimesh.Trimesh(v, f, process=False)
                  for v, f in coacd.run_coacd(coacd.Mesh(mesh.vertices, mesh.faces), threshold=threshold)]
     elif method == "vhacd":
-        import pybullet
+        from cpn_data.bullet import pybullet, quiet_fd
 
         with tempfile.TemporaryDirectory() as tmp:
             src, dst, log = (Path(tmp) / n for n in ("in.obj", "out.obj", "log.txt"))
             mesh.export(src)
-            with _quiet_stdout():
+            with quiet_fd(1):  # V-HACD prints progress bars
                 pybullet.vhacd(str(src), str(dst), str(log), resolution=int(resolution), concavity=float(concavity))
             parts = _read_parts(dst) if dst.is_file() else []
     else:

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pybullet
 
+from cpn_data.bullet import pybullet
 from cpn_data.geometry import invert_transform, make_transform, matrix_to_quat, quat_to_matrix, random_rotation
 
 TABLE_SIZE = 1.5  # side of the square table (m); larger than the tray and every camera footprint

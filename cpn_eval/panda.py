@@ -16,8 +16,8 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
-import pybullet
 
+from cpn_data.bullet import pybullet
 from cpn_data.geometry import invert_transform, make_transform, matrix_to_quat, quat_to_matrix
 from cpn_data.gripper import HAND_DEPTH, MAX_WIDTH, PANDA_DIR, panda_urdf, pybullet_data_path
 

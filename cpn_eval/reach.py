@@ -30,8 +30,8 @@ leaves no trace in the simulation.
 from __future__ import annotations
 
 import numpy as np
-import pybullet
 
+from cpn_data.bullet import pybullet
 from cpn_eval.controller import dls_velocity, flip_closer, nullspace_velocity, pose_error
 from cpn_eval.grasping import pregrasp_pose, retreat_pose
 from cpn_eval.panda import ARM_JOINTS, HAND_LINK, PandaArm

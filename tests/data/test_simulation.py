@@ -167,3 +167,13 @@ def test_decomposition_method_errors_are_clear():
     except ImportError:
         with pytest.raises(InputError, match="pip install coacd"):
             convex_parts(channel.vertices, channel.faces, method="coacd")
+
+
+def test_importing_the_simulation_prints_nothing():
+    import subprocess
+    import sys
+
+    # pybullet's own build-time banner on stderr would come before a command's one error line
+    res = subprocess.run([sys.executable, "-c", "import cpn_data.simulation, cpn_eval.reach"], capture_output=True,
+                         text=True, check=True)
+    assert res.stderr == "" and res.stdout == ""

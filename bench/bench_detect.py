@@ -70,7 +70,10 @@ def file_scenes(folder: Path, per_count: int) -> dict:
     from cpn_data.store import read_scene
 
     out = {}
-    for path in sorted(Path(folder).glob("*.h5")):
+    folder = Path(folder) / "scenes" if (Path(folder) / "scenes").is_dir() else Path(folder)  # OUT or OUT/scenes
+    if not any(folder.glob("*.h5")):
+        raise SystemExit(f"--scenes {folder}: no scene files (*.h5)")
+    for path in sorted(folder.glob("*.h5")):
         sc = read_scene(path)
         n = int(sc.num_objects)
         if n in COUNTS and len(out.setdefault(n, [])) < per_count and sc.tsdf:

@@ -373,9 +373,14 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
                 loss, logits = step_loss(net, tsdf, pairs, targets, _hand_fit(batch, dev), pos_weight, which,
                                          tc.consistency, amp_dtype, quality, tc.quality_loss)
                 value = loss.item()
-                if not np.isfinite(value):  # stop before the weights take it: the checkpoints keep the last epoch
-                    raise CpnError(f"training diverged: loss {value} in epoch {epoch + 1}; {run} keeps the "
-                                   f"checkpoints of the epochs before it (try a lower train.lr)")
+                diverged = not np.isfinite(value)
+                if dist.is_initialized():  # every rank stops, or the others would wait in backward's all-reduce
+                    flag = torch.tensor([float(diverged)], device=dev)
+                    dist.all_reduce(flag)
+                    diverged = bool(flag.item())
+                if diverged:  # stop before the weights take it: the checkpoints keep the last epoch
+                    raise CpnError(f"training diverged: a loss that is not finite (NaN or inf) in epoch {epoch + 1}; "
+                                   f"{run} keeps the checkpoints of the epochs before it (try a lower train.lr)")
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()
                 scaler.step(optimizer)

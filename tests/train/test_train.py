@@ -129,6 +129,19 @@ def test_torchrun_two_processes_gives_one_model_and_one_set_of_files(scenes, tin
     assert _rows(run)[-1]["val_loss"] == pytest.approx(_rows(single)[-1]["val_loss"], rel=1e-4)
 
 
+def test_torchrun_stops_every_rank_when_one_rank_diverges(scenes, tiny_toml, tmp_path):
+    # rank 1's loss alone turns NaN: rank 0 must stop too, not wait in the gradients' all-reduce
+    run = tmp_path / "ddp"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PROJECT_ROOT), os.environ.get("PYTHONPATH", "")]))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(Path(__file__).with_name("ddp_worker.py")), str(scenes), str(run), str(tiny_toml), "nan-on-rank-1"]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    for r in (0, 1):
+        assert (run / f"rank{r}.error").read_text().startswith("training diverged: a loss that is not finite")
+    assert not (run / "checkpoints" / "last.pt").exists()
+
+
 def test_torchrun_trains_a_model_whose_quality_head_the_loss_leaves_alone(scenes, tiny_toml, tmp_path):
     """A model with a quality head and quality_loss = 0 (say, fine-tuning such a model with the default
     profile): DDP must be told that the head gets no gradient, or the second step fails."""
@@ -405,7 +418,8 @@ def test_a_diverging_loss_stops_the_run_before_the_weights_take_it(scenes, tmp_p
           device="cpu")
     kept = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
     monkeypatch.setattr(train_module, "step_loss", nan_loss)
-    with pytest.raises(CpnError, match=r"training diverged: loss nan in epoch 2; .*run keeps the checkpoints"):
+    with pytest.raises(CpnError, match=r"training diverged: a loss that is not finite \(NaN or inf\) in epoch 2; "
+                                       r".*run keeps the checkpoints"):
         train(cfg, scenes, tmp_path / "run", resume=True, device="cpu")
     last = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
     assert last["epoch"] == 1 and all(torch.equal(last["model"][k], v) for k, v in kept["model"].items())

@@ -31,11 +31,16 @@ from cpn_data.gripper import LEFT, MAX_WIDTH, PALM, RIGHT, part_collision_points
 TABLE_Z = 0.0
 # Hand points transformed per chunk (bounds the memory of one step to ~100 MB).
 _CHUNK_POINTS = 2_000_000
-# Occupancy codes summed over a pose's points: blocked points count in the high bits, near ones in the middle
-# bits, doubtful ones in the low bits (each count below 2^20 points).
-_SHIFT = 20
-_BLOCKED, _NEAR, _DOUBTFUL = 1 << (2 * _SHIFT), 1 << _SHIFT, 1
+# Occupancy codes (int32) summed over a stage's points: blocked points count in the high bits, near ones in the
+# middle bits, doubtful ones in the low bits. A stage has at most _MASK points, so no field carries into the next.
+_SHIFT = 10
+BLOCKED, NEAR, DOUBTFUL = 1 << (2 * _SHIFT), 1 << _SHIFT, 1
 _MASK = (1 << _SHIFT) - 1
+# Points per stage of a staged count (count_hand_points with a limit), then _MASK a stage: a pose over the limit
+# is dropped after the first stage that finds it so, and most blocked poses are found within a few dozen points.
+_STAGES = (8, 8, 16, 32, 64, 128, 256, 512)
+# The spread-out order of the stages is built over at most this many points (the rest keep their order).
+_SPREAD_POINTS = 1024
 
 
 class HandPoints:
@@ -45,7 +50,11 @@ class HandPoints:
     points move by (o - MAX_WIDTH) / 2 along y and the right finger's by the
     opposite, which reproduces ``collision_points(o, spacing)`` (fingers
     translate rigidly). palm: (Pp, 3) (sorted by z, nearest the fingers
-    first), left: (Pl, 3), right: (Pr, 3) float32.
+    first), left: (Pl, 3), right: (Pr, 3) float32. stages: the same points
+    split into the stages of a staged count (:func:`count_hand_points`), a
+    list of (palm, left, right) (n, 3) float32 subsets, in a spread-out order
+    (:func:`_spread_order`) so that the first few points already cover the
+    whole hand.
     """
 
     def __init__(self, spacing: float, device="cpu"):
@@ -54,6 +63,7 @@ class HandPoints:
         palm = pts[part == PALM]
         palm = palm[np.argsort(-palm[:, 2], kind="stable")]  # nearest the fingers first
         self.palm, self.left, self.right = as_t(palm), as_t(pts[part == LEFT]), as_t(pts[part == RIGHT])
+        self.stages = _stages(self.palm, self.left, self.right)
 
     def __len__(self) -> int:
         return len(self.palm) + len(self.left) + len(self.right)
@@ -62,6 +72,7 @@ class HandPoints:
         """A copy on ``device``."""
         out = object.__new__(HandPoints)
         out.palm, out.left, out.right = (a.to(device) for a in (self.palm, self.left, self.right))
+        out.stages = [tuple(a.to(device) for a in stage) for stage in self.stages]
         return out
 
     def at_opening(self, opening: float) -> np.ndarray:
@@ -69,6 +80,45 @@ class HandPoints:
         shift = np.array([0.0, (opening - MAX_WIDTH) / 2.0, 0.0], dtype=np.float32)
         return np.concatenate([self.palm.cpu().numpy(), self.left.cpu().numpy() + shift,
                                self.right.cpu().numpy() - shift])
+
+
+def _spread_order(points: np.ndarray, count: int) -> np.ndarray:
+    """(N,) a permutation of N points whose first ``count`` are in farthest-point order, starting from the point
+    of greatest z (a fingertip: the part that goes deepest); the rest keep their order."""
+    n = len(points)
+    first = np.zeros(min(n, count), dtype=np.int64)
+    if n == 0:
+        return first
+    first[0] = int(np.argmax(points[:, 2]))
+    dist = np.linalg.norm(points - points[first[0]], axis=1)
+    for k in range(1, len(first)):
+        first[k] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.linalg.norm(points - points[first[k]], axis=1))
+    rest = np.setdiff1d(np.arange(n), first, assume_unique=True)
+    return np.concatenate([first, rest])
+
+
+def _stages(palm: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> list:
+    """The hand's points in stages: sizes _STAGES, then _MASK each, in :func:`_spread_order` over all parts (at the
+    maximum opening). Returns a list of (palm, left, right) subsets, each (n, 3) float32, n possibly 0."""
+    parts = (palm, left, right)
+    every = torch.cat([p.cpu() for p in parts]).double().numpy()
+    part = np.repeat(np.arange(3), [len(p) for p in parts])
+    index = np.concatenate([np.arange(len(p)) for p in parts])
+    order = _spread_order(every, _SPREAD_POINTS)
+    sizes, done = [], 0
+    for size in _STAGES + (_MASK,) * (len(order) // _MASK + 1):
+        if done >= len(order):
+            break
+        sizes.append(min(size, len(order) - done))
+        done += sizes[-1]
+    out, start = [], 0
+    for size in sizes:
+        chunk = order[start:start + size]
+        start += size
+        out.append(tuple(p[torch.as_tensor(np.sort(index[chunk[part[chunk] == k]]), device=p.device)]
+                         for k, p in enumerate(parts)))
+    return out
 
 
 class OccupancyLookup:
@@ -95,19 +145,19 @@ class OccupancyLookup:
                  clearance: float = 0.0):
         n = grid.shape
         z = grid.origin[2] + (torch.arange(-1, n[2] + 1, device=tsdf.device) + 0.5) * grid.voxel_size
-        occ = (z < TABLE_Z).expand(n[0] + 2, n[1] + 2, n[2] + 2).to(torch.int64) * _BLOCKED  # pad: below the table
+        occ = (z < TABLE_Z).expand(n[0] + 2, n[1] + 2, n[2] + 2).to(torch.int32) * BLOCKED  # pad: below the table
         blocked = tsdf < 0
         if speckle is not None:
             blocked = blocked & ~speckle
         if doubtful is not None:
             blocked = blocked & ~doubtful
-        inner = blocked.to(torch.int64) * _BLOCKED
+        inner = blocked.to(torch.int32) * BLOCKED
         if doubtful is not None:
-            inner = torch.where(doubtful, _DOUBTFUL, inner)
+            inner = torch.where(doubtful, DOUBTFUL, inner)
         if clearance > 0:  # near: within the clearance of a blocked voxel above the table
             above = (z[1:-1] > TABLE_Z + grid.voxel_size)[None, None, :]
             near = grow_blocked(blocked & above, clearance / grid.voxel_size) & ~blocked
-            inner = torch.where(near, _NEAR, inner)
+            inner = torch.where(near, NEAR, inner)
         occ[1:-1, 1:-1, 1:-1] = inner
         self._occ = occ.reshape(-1)
         self.obstacles = obstacles
@@ -120,15 +170,14 @@ class OccupancyLookup:
         self.voxel_size = float(grid.voxel_size)
 
     def cells(self, cell: torch.Tensor) -> torch.Tensor:
-        """cell: (..., 3) points in voxel-cell units -> (...) int64 codes (2^40 blocked, 2^20 near, 1 doubtful,
-        0 free)."""
+        """cell: (..., 3) points in voxel-cell units -> (...) int32 codes (BLOCKED, NEAR, DOUBTFUL or 0 free)."""
         c = torch.floor(cell).clamp_(min=self._lo, max=self._hi)
         flat = torch.matmul(c, self._strides).add_(self._offset).to(torch.int64)  # padded flat index
-        return self._occ[flat]
+        return self._occ.index_select(0, flat.reshape(-1)).view(flat.shape)
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
         """points: (..., 3) world, metres -> (...) bool blocked (obstacles not included)."""
-        return self.cells((points - self.origin) / self.voxel_size) >= _BLOCKED
+        return self.cells((points - self.origin) / self.voxel_size) >= BLOCKED
 
 
 def grow_blocked(blocked: torch.Tensor, radius: float) -> torch.Tensor:
@@ -220,39 +269,50 @@ def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: to
     """Hand points in blocked, doubtful and near space for each pose.
 
     T_world_tcp: (M, 4, 4) float32 TCP poses; opening: (M,) finger openings (m).
-    limit: when given, the check goes in stages (fingers, the palm's half
-    nearer the fingers, its far half, the obstacles) and each stage only sees
-    the poses with at most ``limit`` blocked points so far, so counts above
-    ``limit`` are lower bounds (and so are those poses' other counts).
-    Returns :class:`HandCounts`.
+    limit: when given, the check goes in the stages of ``hand.stages`` (8
+    points, 8 more, 16, ... spread over the whole hand), then the obstacles,
+    and each stage only sees the poses with at most ``limit`` blocked points
+    so far, so counts above ``limit`` are lower bounds (and so are those
+    poses' other counts); the counts of every pose within the limit are
+    exact. Returns :class:`HandCounts`.
     """
     vs = lookup.voxel_size
     R = T_world_tcp[:, :3, :3] / vs  # world rotation and voxel scaling in one
     t = (T_world_tcp[:, :3, 3] - lookup.origin) / vs  # TCP in voxel-cell units
     shift = ((opening - MAX_WIDTH) / 2.0)[:, None] * R[:, :, 1]  # (M, 3) finger move along the closing axis
-
-    def count(points, rows, offset):
-        out = []
-        step = max(1, _CHUNK_POINTS // max(1, len(points)))
-        for a in range(0, len(rows), step):
-            r = rows[a:a + step]
-            cell = torch.baddbmm((t[r] + offset[r])[:, None, :], points.expand(len(r), -1, -1),
-                                 R[r].transpose(1, 2))  # (m, P, 3)
-            out.append(lookup.cells(cell).sum(dim=1, dtype=torch.int64))
-        return torch.cat(out) if out else torch.zeros(0, dtype=torch.int64, device=R.device)
-
-    all_rows = torch.arange(len(R), device=R.device)
-    n = count(hand.left, all_rows, shift) + count(hand.right, all_rows, -shift)
-    zero = torch.zeros_like(t)
-    half = len(hand.palm) // 2
-    for part in (hand.palm[:half], hand.palm[half:]):  # the palm's half nearer the fingers first
-        rows = all_rows if limit is None else all_rows[(n >> (2 * _SHIFT)) <= limit]
-        n[rows] += count(part, rows, zero)
-    blocked, near, doubtful = n >> (2 * _SHIFT), (n >> _SHIFT) & _MASK, n & _MASK
+    bases = (t, t + shift, t - shift)  # palm, left finger, right finger: where each part's frame sits
+    blocked, near, doubtful = (torch.zeros(len(R), dtype=torch.int64, device=R.device) for _ in range(3))
+    rows = torch.arange(len(R), device=R.device)
+    for stage in hand.stages:
+        if limit is not None:
+            rows = rows[blocked[rows] <= limit]
+        if len(rows) == 0:
+            break
+        codes = torch.zeros(len(rows), dtype=torch.int32, device=R.device)
+        R_rows = R[rows]
+        for points, base in zip(stage, bases):
+            if len(points):
+                codes += _code_sums(lookup, points, base[rows], R_rows)
+        blocked[rows] += codes >> (2 * _SHIFT)
+        near[rows] += (codes >> _SHIFT) & _MASK
+        doubtful[rows] += codes & _MASK
     if lookup.obstacles is not None and len(lookup.obstacles) and len(R):
+        rows = torch.arange(len(R), device=R.device)
         blocked = blocked + _obstacle_points(lookup.obstacles, hand, T_world_tcp, opening,
-                                             all_rows if limit is None else all_rows[blocked <= limit])
+                                             rows if limit is None else rows[blocked <= limit])
     return HandCounts(blocked, doubtful, near)
+
+
+def _code_sums(lookup: OccupancyLookup, points: torch.Tensor, base: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+    """(m,) int32 sums of the occupancy codes of ``points`` (P, 3), TCP frame, P <= _MASK, at m poses: R (m, 3, 3)
+    rotation over voxel size, base (m, 3) the part's frame in voxel-cell units."""
+    out = []
+    step = max(1, _CHUNK_POINTS // len(points))
+    for a in range(0, len(R), step):
+        cell = torch.baddbmm(base[a:a + step, None, :], points.expand(len(R[a:a + step]), -1, -1),
+                             R[a:a + step].transpose(1, 2))  # (m, P, 3)
+        out.append(lookup.cells(cell).sum(dim=1, dtype=torch.int32))
+    return torch.cat(out)
 
 
 def _obstacle_points(obstacles: Obstacles, hand: HandPoints, T: torch.Tensor, opening: torch.Tensor,

@@ -46,13 +46,13 @@ class UnknownSpace(NamedTuple):
     unknown, speckle, doubtful: bool masks (speckle and doubtful are subsets of
     unknown); cleaned: float32 TSDF with every speckle voxel set to the mean of its observed
     neighbours (:func:`fill_speckle`),
-    the source of contact sampling.
+    the source of contact sampling (None when :func:`classify_unknown` was told not to fill).
     """
 
     unknown: torch.Tensor
     speckle: torch.Tensor
     doubtful: torch.Tensor
-    cleaned: torch.Tensor
+    cleaned: torch.Tensor | None
 
 
 def box_sum(x: torch.Tensor, r: int) -> torch.Tensor:
@@ -72,11 +72,14 @@ def box_sum(x: torch.Tensor, r: int) -> torch.Tensor:
     return out
 
 
-def classify_unknown(tsdf: torch.Tensor, d, voxel_size: float, weights: torch.Tensor | None = None) -> UnknownSpace:
+def classify_unknown(tsdf: torch.Tensor, d, voxel_size: float, weights: torch.Tensor | None = None,
+                     fill: bool = True) -> UnknownSpace:
     """Split the never-observed voxels of ``tsdf`` into speckle, doubtful and occluded (module docstring).
 
     tsdf: (nx, ny, nz) float32; d: :class:`cpn_data.config.DetectConfig`;
     voxel_size: metres; weights: optional (nx, ny, nz) fusion weights on the same device.
+    fill: make ``cleaned`` (:func:`fill_speckle`, half the time here); without it ``cleaned`` is None, for a
+    caller that needs only the masks.
     """
     unknown = (weights <= 0) if weights is not None else (tsdf <= -1.0 + UNKNOWN_TOLERANCE)
     negative = tsdf < 0  # observed inside, or unknown (-1)
@@ -99,7 +102,7 @@ def classify_unknown(tsdf: torch.Tensor, d, voxel_size: float, weights: torch.Te
     kind = _unblock(torch.where(sparse, 1, torch.where(near, 0, 2)).to(torch.uint8), tsdf.shape)  # per voxel
     speckle = unknown & (kind == 1)
     doubtful = unknown & (kind == 2)
-    return UnknownSpace(unknown, speckle, doubtful, fill_speckle(tsdf, unknown, speckle))
+    return UnknownSpace(unknown, speckle, doubtful, fill_speckle(tsdf, unknown, speckle) if fill else None)
 
 
 def fill_speckle(tsdf: torch.Tensor, unknown: torch.Tensor, speckle: torch.Tensor) -> torch.Tensor:

@@ -65,7 +65,7 @@ class HandFit:
         """
         d, A, device = self.detect, self.approaches, tsdf.device
         hand, rule = self._hand(device)
-        unknown = classify_unknown(tsdf, d, grid.voxel_size)
+        unknown = classify_unknown(tsdf, d, grid.voxel_size, fill=False)  # the masks only
         lookup = OccupancyLookup(tsdf, grid, unknown.speckle, unknown.doubtful)
         origin = torch.tensor(grid.origin, dtype=torch.float64, device=device)
         w = origin + (pairs.to(device, torch.float64) + 0.5) * grid.voxel_size  # (P, 2, 3) world

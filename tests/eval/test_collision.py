@@ -3,8 +3,9 @@ import numpy as np
 import torch
 
 from cpn_data.gripper import PALM, collision_points, part_bounds
-from cpn_eval.collision import (HandPoints, Obstacles, OccupancyLookup, count_hand_points, count_occupied,
-                                 grow_blocked)
+from cpn_data.gripper import MAX_WIDTH
+from cpn_eval.collision import (BLOCKED, DOUBTFUL, NEAR, HandPoints, Obstacles, OccupancyLookup, count_hand_points,
+                                 count_occupied, grow_blocked)
 from tests.eval.synthetic import cube_on_table, grid_for, tsdf_volume
 
 GRID = grid_for((64, 64, 48))
@@ -123,7 +124,7 @@ def test_clearance_marks_points_near_surfaces_but_not_near_the_table():
                         [0.096, 0.096, 0.02]])  # inside the cube
     grown = OccupancyLookup(cube.tensor(), cube.grid, clearance=1.5 * vs)
     plain = OccupancyLookup(cube.tensor(), cube.grid)
-    near, blocked = 1 << 20, 1 << 40
+    near, blocked = NEAR, BLOCKED
     cells = lambda look: look.cells((pts - look.origin) / vs).tolist()  # noqa: E731
     assert cells(grown) == [near, 0, 0, blocked]
     assert cells(plain) == [0, 0, 0, blocked]
@@ -134,7 +135,7 @@ def test_clearance_marks_points_near_surfaces_but_not_near_the_table():
     doubtful = torch.zeros((8, 8, 8), dtype=torch.bool)
     doubtful[3, 2, 2] = doubtful[6, 6, 6] = True
     look = OccupancyLookup(t, grid_for((8, 8, 8), origin=(0.0, 0.0, 0.0)), doubtful=doubtful, clearance=1.5 * vs)
-    assert look.cells(torch.tensor([[3.5, 2.5, 2.5], [6.5, 6.5, 6.5], [4.5, 2.5, 2.5]])).tolist() == [near, 1, 0]
+    assert look.cells(torch.tensor([[3.5, 2.5, 2.5], [6.5, 6.5, 6.5], [4.5, 2.5, 2.5]])).tolist() == [near, DOUBTFUL, 0]
 
 
 def test_hand_counts_split_blocked_near_and_doubtful():
@@ -149,3 +150,84 @@ def test_hand_counts_split_blocked_near_and_doubtful():
     assert c.blocked.item() == 0 and c.near.item() > 0  # 2.5 mm off: near, not blocked
     assert count_hand_points(OccupancyLookup(cube.tensor(), cube.grid), hand, T, snug).near.item() == 0
     assert count_hand_points(look, hand, T, inside).blocked.item() > 20
+
+
+def test_stages_split_every_hand_point_once_spread_over_the_hand():
+    for spacing in (0.005, 0.015):
+        hand = HandPoints(spacing)
+        sizes = [sum(len(p) for p in stage) for stage in hand.stages]
+        assert sizes[:6] == [8, 8, 16, 32, 64, 128] and max(sizes) <= 1023 and sum(sizes) == len(hand)
+        for k, part in enumerate((hand.palm, hand.left, hand.right)):
+            got = torch.cat([stage[k] for stage in hand.stages])
+            assert len(got) == len(part)
+            assert torch.equal(torch.unique(got, dim=0), torch.unique(part, dim=0))
+        first = hand.stages[0]
+        assert all(len(p) > 0 for p in first)  # the first 8 points already touch the palm and both fingers
+        tip = torch.cat([hand.left, hand.right])[:, 2].max()
+        assert torch.cat(first)[:, 2].max() == tip  # starting from a fingertip
+
+
+def _reference_counts(lookup, hand, T, opening):
+    """Every hand point of every pose looked up in one transform (no stages): (blocked, doubtful, near)."""
+    vs = lookup.voxel_size
+    R, t = T[:, :3, :3] / vs, (T[:, :3, 3] - lookup.origin) / vs
+    shift = ((opening - MAX_WIDTH) / 2.0)[:, None] * R[:, :, 1]
+    codes = []
+    for points, base in ((hand.palm, t), (hand.left, t + shift), (hand.right, t - shift)):
+        cell = torch.baddbmm(base[:, None, :], points.expand(len(R), -1, -1), R.transpose(1, 2))
+        codes.append(lookup.cells(cell).to(torch.int64))
+    c = torch.cat(codes, dim=1)
+    return (c == BLOCKED).sum(1), (c == DOUBTFUL).sum(1), (c == NEAR).sum(1)
+
+
+def test_staged_counts_are_exact_within_the_limit_and_lower_bounds_above_it():
+    cube = cube_on_table(0.04, GRID, (0.096, 0.096))
+    tsdf = cube.tensor().clone()
+    doubtful = torch.zeros(GRID.shape, dtype=torch.bool)
+    doubtful[40:50, 20:40, 5:30] = True  # a doubtful block beside the cube
+    tsdf[doubtful] = -1.0
+    lookup = OccupancyLookup(tsdf, cube.grid, doubtful=doubtful, clearance=0.0045)
+    rng = np.random.default_rng(3)
+    poses = []
+    for _ in range(400):
+        z = rng.normal(size=3)
+        z[2] = -abs(z[2]) - 0.3
+        z /= np.linalg.norm(z)
+        y = np.cross(z, rng.normal(size=3))
+        poses.append(_pose(rng.uniform([0.05, 0.05, 0.01], [0.15, 0.15, 0.09]), approach=z,
+                           closing=y / np.linalg.norm(y))[0])
+    T = torch.stack(poses)
+    opening = torch.as_tensor(rng.uniform(0.0, 0.08, size=len(T)), dtype=torch.float32)
+    hand = HandPoints(0.005)
+    ref = _reference_counts(lookup, hand, T, opening)
+    full = count_hand_points(lookup, hand, T, opening)
+    for got, want in zip((full.blocked, full.doubtful, full.near), ref):
+        assert torch.equal(got, want)
+    assert 40 < int((ref[0] == 0).sum()) < 360 and int(ref[1].sum()) > 0 and int(ref[2].sum()) > 0
+    for limit in (0, 5):
+        part = count_hand_points(lookup, hand, T, opening, limit=limit)
+        within = ref[0] <= limit
+        assert torch.equal(part.blocked <= limit, within)
+        for got, want in zip((part.blocked, part.doubtful, part.near), ref):
+            assert torch.equal(got[within], want[within])
+            assert (got <= want).all()
+        assert (part.blocked[~within] > limit).all()
+
+
+def test_counts_do_not_carry_between_fields_when_every_point_is_one_kind():
+    hand = HandPoints(0.005)  # 3598 points: stages of up to 1023 of one kind
+    grid = grid_for((96, 96, 96))
+    T = _pose((0.144, 0.144, 0.05))
+    pts = hand.at_opening(0.05) @ T[0, :3, :3].numpy().T + T[0, :3, 3].numpy()
+    lo, hi = np.asarray(grid.origin), np.asarray(grid.origin) + np.asarray(grid.shape) * grid.voxel_size
+    assert (pts > lo + 0.01).all() and (pts < hi - 0.01).all()  # the whole hand inside the grid
+    ones = torch.ones(grid.shape)
+    every = torch.ones(grid.shape, dtype=torch.bool)
+    c = count_hand_points(OccupancyLookup(-ones, grid), hand, T, torch.tensor([0.05]))
+    assert (c.blocked.item(), c.doubtful.item(), c.near.item()) == (len(hand), 0, 0)
+    c = count_hand_points(OccupancyLookup(-ones, grid, doubtful=every), hand, T, torch.tensor([0.05]))
+    assert (c.blocked.item(), c.doubtful.item(), c.near.item()) == (0, len(hand), 0)
+    near = OccupancyLookup(ones, grid)
+    near._occ.fill_(NEAR)  # every voxel near (a clearance that wide would take long to grow)
+    c = count_hand_points(near, hand, T, torch.tensor([0.05]))
+    assert (c.blocked.item(), c.doubtful.item(), c.near.item()) == (0, 0, len(hand))

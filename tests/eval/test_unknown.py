@@ -50,6 +50,9 @@ def test_speckle_doubtful_and_occluded():
     assert u.speckle[28, 2, 26]  # ... its corners are
     assert u.cleaned[40, 21, 21] == 1.0 and u.cleaned[5, 20, 20] == -1.0  # speckle reads as free
     assert (u.cleaned[~u.speckle] == _scene()[~u.speckle]).all()
+    masks = classify_unknown(_scene(), D, 0.003, fill=False)  # the masks alone, as the hand fit takes them
+    assert masks.cleaned is None
+    assert all(torch.equal(a, b) for a, b in zip(masks[:3], u[:3]))
 
 
 def test_weights_decide_what_is_unknown():

@@ -81,24 +81,33 @@ def _init_worker():
 
 def stale_items(items: Sequence[Item], out_dir: Path, suffix: str, differs: Callable[[Path], list[str]],
                 overwrite: bool = False) -> set[str]:
-    """Names of the finished items that were made with other settings, to be redone.
+    """Names of the finished items that were made with other settings, or cannot be read, to be redone.
 
     differs(path) gives the differing settings of a finished output (empty:
-    same settings). Without ``overwrite`` any such item is an InputError
-    naming the keys and the file, so a run never mixes items of two settings.
+    same settings), or raises InputError for a file it cannot read (cut
+    short, damaged, not of its kind). Without ``overwrite`` any such item is
+    an InputError naming the file and the keys (or why it cannot be read), so
+    a run never mixes items of two settings.
     """
-    stale = {}
+    stale, unreadable = {}, {}
     for it in items:
         path = Path(out_dir) / f"{it.name}{suffix}"
         if path.exists():
-            keys = differs(path)
+            try:
+                keys = differs(path)
+            except InputError as exc:
+                unreadable[it.name] = exc
+                continue
             if keys:
                 stale[it.name] = (path, keys)
+    if unreadable and not overwrite:
+        raise InputError(f"{next(iter(unreadable.values()))} ({len(unreadable)} finished item(s) cannot be read); "
+                         f"pass --overwrite to redo them, or remove them")
     if stale and not overwrite:
         path, keys = next(iter(stale.values()))
         raise InputError(f"{path}: made with other settings: {'; '.join(keys)} ({len(stale)} finished item(s) "
                          f"differ); pass --overwrite to redo them, or keep their settings or pick another --out")
-    return set(stale)
+    return set(stale) | set(unreadable)
 
 
 def run_batch(items: Sequence[Item], fn: Callable[[Item], dict], out_dir: Path, suffix: str,

@@ -33,6 +33,9 @@ DEFAULT_CONFIG = shipped("configs/default.toml")
 # Memory a TSDF grid takes per voxel while a scene is made (clean and noisy fusion, TSDF and weight in
 # float32 each, plus the saved copies); a grid that cannot fit in this machine's memory is refused up front.
 BYTES_PER_VOXEL = 32
+# The most objects a scene or clutter round takes: the default tray holds a few dozen, and a count in the
+# hundreds (a typing slip) would only simulate for hours.
+MAX_OBJECTS = 100
 
 
 @dataclass(frozen=True)
@@ -166,8 +169,8 @@ class SceneConfig:
         if self.hard_mismatch_ratio > 0 and not self.mismatch_angle < self.hard_mismatch_angle <= 90:
             raise ConfigError(f"scene.hard_mismatch_angle must lie in (scene.mismatch_angle, 90] degrees, "
                               f"got {self.hard_mismatch_angle!r}")
-        if not self.num_objects or min(self.num_objects) < 1:
-            raise ConfigError(f"scene.num_objects must be a non-empty list of positive counts, "
+        if not self.num_objects or min(self.num_objects) < 1 or max(self.num_objects) > MAX_OBJECTS:
+            raise ConfigError(f"scene.num_objects must be a non-empty list of counts from 1 to {MAX_OBJECTS}, "
                               f"got {list(self.num_objects)}")
         if not self.save_views or min(self.save_views) < 1 or list(self.save_views) != sorted(set(self.save_views)):
             raise ConfigError(f"scene.save_views must be increasing positive view counts, got {list(self.save_views)}")
@@ -411,8 +414,8 @@ class EvalConfig:
             raise ConfigError(f"eval.mode must be pile, packed or stacked, got '{self.mode}'")
         if self.robot not in ("arm", "hand"):
             raise ConfigError(f"eval.robot must be arm or hand, got '{self.robot}'")
-        if not self.num_objects or min(self.num_objects) < 1:
-            raise ConfigError(f"eval.num_objects must be positive counts, got {list(self.num_objects)}")
+        if not self.num_objects or min(self.num_objects) < 1 or max(self.num_objects) > MAX_OBJECTS:
+            raise ConfigError(f"eval.num_objects must be counts from 1 to {MAX_OBJECTS}, got {list(self.num_objects)}")
         _positive(self, "eval", "rounds", "max_failures", "max_attempts_factor", "single_trials", "max_width",
                   "finger_friction", "finger_force", "finger_speed", "close_time", "lift_height", "side_angle",
                   "workspace", "hand_views", "hand_radius", "hand_width", "hand_height", "hand_focal", "hand_step",

@@ -56,10 +56,7 @@ def label_settings(cfg) -> dict:
 
 
 def _labels_differ(path: Path, current: dict) -> list[str]:
-    try:
-        return settings_diff(fill_added(read_settings(path, "labels")), current, ignore=COSMETIC)
-    except InputError as exc:
-        return [f"unreadable ({exc})"]
+    return settings_diff(fill_added(read_settings(path, "labels")), current, ignore=COSMETIC)  # InputError: unreadable
 
 
 def _label_item(item: Item, specs: dict, cfg, out_dir: Path, seed: int) -> dict:

@@ -340,10 +340,7 @@ def _note_summary(path: Path, **keys) -> None:
 def _scene_differs(path: Path, cfg) -> list[str]:
     """Differing settings of a finished scene file: the sections that make it, and the labels' grasp depth."""
     keys = ("tsdf", "gripper", "scene")
-    try:
-        stored = read_settings(path, "scene")
-    except InputError as exc:
-        return [f"unreadable ({exc})"]
+    stored = read_settings(path, "scene")  # InputError if it cannot be read
     current = cfg.to_dict()
     diff = settings_diff({k: stored.get(k, {}) for k in keys}, {k: current[k] for k in keys})
     if cfg.scene.depth_rule:  # the hand check used these

@@ -28,6 +28,16 @@ def test_bad_options_give_one_line(tmp_path):
     assert res.exit_code == 2 and "unknown key 'label'" in res.output
 
 
+def test_object_counts_past_the_bound_give_one_line(tmp_path):
+    for cmd in (["make-scenes", "--objects", "primitives", "--labels", str(tmp_path), "--out", str(tmp_path / "s"),
+                 "--num-scenes", "1"],
+                ["eval-clutter", "--objects", "primitives", "--out", str(tmp_path / "e"), "--scorer", "antipodal"]):
+        res = runner.invoke(app, cmd + ["--num-objects", "5,500"])
+        assert res.exit_code == 2 and "Traceback" not in res.output
+        assert "num_objects must be" in res.output and "from 1 to 100, got [5, 500]" in res.output
+    assert not (tmp_path / "s").exists() and not (tmp_path / "e").exists()
+
+
 def test_objects_lists_sizes():
     res = runner.invoke(app, ["objects", "primitives"])
     assert res.exit_code == 0

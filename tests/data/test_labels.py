@@ -166,6 +166,25 @@ def test_a_rerun_with_other_settings_is_refused_or_redone_with_overwrite(tmp_pat
     assert all(read_labels(p).config["labels"]["max_pairs"] == 40 for p in (tmp_path / "labels").glob("*.h5"))
 
 
+def test_a_finished_file_that_cannot_be_read_is_named_and_redone_with_overwrite(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    runner = CliRunner()
+    args = ["label-meshes", "--objects", "primitives", "--out", str(tmp_path), "--limit", "2", "--no-png"]
+    assert runner.invoke(app, args).exit_code == 0
+    done = sorted((tmp_path / "labels").glob("*.h5"))
+    done[0].write_bytes(done[0].read_bytes()[:300])  # cut short
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert done[0].name in res.output and "(1 finished item(s) cannot be read)" in res.output
+    assert "other settings" not in res.output and "--overwrite" in res.output
+    res = runner.invoke(app, args + ["--overwrite"])
+    assert res.exit_code == 0 and json.loads(res.stdout[res.stdout.index("{"):])["labelled"] == 1
+    assert read_labels(done[0]).config["labels"] == read_labels(done[1]).config["labels"]
+
+
 def test_a_batch_where_every_item_fails_exits_non_zero(tmp_path):
     from typer.testing import CliRunner
 

@@ -180,8 +180,8 @@ def make_scenes_cmd(
     labels: Annotated[Path, typer.Option("--labels", help="Folder of <object>.h5 labels (label-meshes' OUT/labels).")],
     out: Annotated[Path, typer.Option("--out", help="Output folder; scenes go to OUT/scenes/.")],
     num_scenes: Annotated[int, typer.Option("--num-scenes", min=1, help="Scenes to make (0 .. M-1).")],
-    num_objects: Annotated[Optional[str], typer.Option("--num-objects", help="Object counts cycled over the "
-                                                       "scenes, e.g. 5,10,15,20.")] = None,
+    num_objects: Annotated[Optional[str], typer.Option("--num-objects", help="Object counts (1-100) cycled "
+                                                       "over the scenes, e.g. 5,10,15,20.")] = None,
     mode: Annotated[Optional[str], typer.Option("--mode", help="pile | packed | stacked.")] = None,
     views: Annotated[Optional[int], typer.Option("--views", min=1, help="Camera views per scene.")] = None,
     config: ConfigOpt = None,
@@ -234,8 +234,8 @@ def eval_clutter_cmd(
     robot: Annotated[Optional[str], typer.Option("--robot", help="arm (closed loop, Panda arm) | hand (VGN "
                                                  "protocol, floating hand).")] = None,
     mode: Annotated[Optional[str], typer.Option("--mode", help="pile | packed | stacked.")] = None,
-    num_objects: Annotated[Optional[str], typer.Option("--num-objects", help="Objects per round (a comma "
-                                                       "list is cycled over the rounds).")] = None,
+    num_objects: Annotated[Optional[str], typer.Option("--num-objects", help="Objects per round, 1-100 (a "
+                                                       "comma list is cycled over the rounds).")] = None,
     rounds: Annotated[Optional[int], typer.Option("--rounds", min=1, help="Rounds (or, with --single, "
                                                   "trials per object).")] = None,
     noise: Annotated[Optional[bool], typer.Option("--noise/--no-noise", help="Kinect noise (default: on with "

@@ -100,13 +100,16 @@ def stale_items(items: Sequence[Item], out_dir: Path, suffix: str, differs: Call
                 continue
             if keys:
                 stale[it.name] = (path, keys)
-    if unreadable and not overwrite:
-        raise InputError(f"{next(iter(unreadable.values()))} ({len(unreadable)} finished item(s) cannot be read); "
-                         f"pass --overwrite to redo them, or remove them")
-    if stale and not overwrite:
-        path, keys = next(iter(stale.values()))
-        raise InputError(f"{path}: made with other settings: {'; '.join(keys)} ({len(stale)} finished item(s) "
-                         f"differ); pass --overwrite to redo them, or keep their settings or pick another --out")
+    if (stale or unreadable) and not overwrite:
+        what = []
+        if unreadable:
+            what.append(f"{next(iter(unreadable.values()))} ({len(unreadable)} finished item(s) cannot be read)")
+        if stale:
+            path, keys = next(iter(stale.values()))
+            what.append(f"{path}: made with other settings: {'; '.join(keys)} ({len(stale)} finished item(s) "
+                        f"differ)")
+        raise InputError(f"{'; and '.join(what)}; pass --overwrite to redo them"
+                         + ("" if unreadable else ", or keep their settings or pick another --out"))
     return set(stale) | set(unreadable)
 
 

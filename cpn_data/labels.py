@@ -74,8 +74,9 @@ def label_meshes(cfg, objects: str, out: Path, workers: int = 1, shard: tuple[in
                  seed: int = 0, limit: int | None = None, overwrite: bool = False) -> dict:
     """Label the objects of ``objects`` (set name or folder) into ``out/labels``.
 
-    An object labelled before with other settings is an InputError naming
-    them, or is labelled again with ``overwrite``. Returns the run's summary
+    An object labelled before with other settings, or whose labels file
+    cannot be read, is an InputError naming them, or is labelled again with
+    ``overwrite``. Returns the run's summary
     (counts, pairs, throughput); per-object records and failures are merged
     into ``out/labels/summary.json``.
     """

@@ -367,8 +367,8 @@ def make_scenes(cfg, objects, labels_dir, out, num_scenes: int, workers: int = 1
     objects: a set name or folder (as ``--objects``) or a list of object names;
     labels_dir: the folder with ``<object>.h5`` labels. Objects without labels are
     left out (listed in the summary); none with labels is an InputError. A
-    finished scene made with other tsdf or scene settings is an InputError
-    naming them, or is made again with ``overwrite``.
+    finished scene made with other tsdf or scene settings, or one that cannot
+    be read, is an InputError naming them, or is made again with ``overwrite``.
     Returns the run's summary; per-scene records go to ``out/scenes/summary.json``.
     """
     if num_scenes < 1:

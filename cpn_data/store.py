@@ -86,7 +86,11 @@ def _check_kind(f, path: Path, kind: str) -> None:
 def read_settings(path: Path, kind: str) -> dict:
     """The settings stored with a labels or scene file (its ``config`` attribute); InputError if unreadable."""
     with _open(path, kind) as f:
-        return json.loads(f.attrs.get("config", "{}"))
+        text = f.attrs.get("config", "{}")
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, TypeError) as exc:
+        raise InputError(f"{path}: damaged {kind} file, its settings are not JSON ({exc})") from None
 
 
 # ---------------------------------------------------------------- object labels

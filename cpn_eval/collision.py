@@ -53,8 +53,8 @@ class HandPoints:
     first), left: (Pl, 3), right: (Pr, 3) float32. stages: the same points
     split into the stages of a staged count (:func:`count_hand_points`), a
     list of (palm, left, right) (n, 3) float32 subsets, in a spread-out order
-    (:func:`_spread_order`) so that the first few points already cover the
-    whole hand.
+    (:func:`_spread_order`, farthest-point over the first _SPREAD_POINTS) so
+    that the first few points already cover the whole hand.
     """
 
     def __init__(self, spacing: float, device="cpu"):
@@ -93,6 +93,9 @@ def _spread_order(points: np.ndarray, count: int) -> np.ndarray:
     dist = np.linalg.norm(points - points[first[0]], axis=1)
     for k in range(1, len(first)):
         first[k] = int(np.argmax(dist))
+        if dist[first[k]] == 0:  # only repeats of points taken are left
+            first = first[:k]
+            break
         dist = np.minimum(dist, np.linalg.norm(points - points[first[k]], axis=1))
     rest = np.setdiff1d(np.arange(n), first, assume_unique=True)
     return np.concatenate([first, rest])
@@ -135,7 +138,8 @@ class OccupancyLookup:
 
     The occupancy grid is padded by one voxel on every side; a point outside
     the grid reads the pad voxel it is clamped to, which is blocked exactly
-    when its centre lies below the table top. Lookups take points already in
+    when its centre lies below the table top (the pad of a shorter axis may be
+    repeated outward, to the same effect; see the constructor). Lookups take points already in
     voxel-cell units, ``(x - origin) / voxel_size``, so a pose transform can
     fold the scaling in (see :func:`count_occupied`).
     """
@@ -159,11 +163,25 @@ class OccupancyLookup:
             near = grow_blocked(blocked & above, clearance / grid.voxel_size) & ~blocked
             inner = torch.where(near, NEAR, inner)
         occ[1:-1, 1:-1, 1:-1] = inner
+        # A point is clamped to [-1, n] on each axis. With one range for all axes, [-1, N] for the longest side
+        # N, the clamp takes scalar bounds (several times faster than per-axis ones); the shorter axes' last
+        # pad layer is then repeated out to N, which reads as the clamp to their own side did. Where that
+        # would more than double the table (or pass 2^24 voxels), the per-axis clamp stays.
+        top = max(n)
+        if (top + 2) ** 3 <= min(2 * occ.numel(), 2 ** 24):
+            for axis, k in enumerate(n):
+                if k < top:  # repeat the last pad layer out to the longest side
+                    last = occ.narrow(axis, k + 1, 1)
+                    occ = torch.cat([occ, last.expand(*[top - k if i == axis else m
+                                                        for i, m in enumerate(occ.shape)])], dim=axis)
+            self._hi = float(top)
+        else:
+            self._hi = torch.tensor(n, dtype=torch.float32, device=tsdf.device)
         self._occ = occ.reshape(-1)
         self.obstacles = obstacles
-        self._lo = torch.full((3,), -1.0, device=tsdf.device)  # clamp to [-1, n]
-        self._hi = torch.tensor(n, dtype=torch.float32, device=tsdf.device)
-        self._strides = torch.tensor([(n[1] + 2) * (n[2] + 2), n[2] + 2, 1], dtype=torch.float32,
+        self._lo = -1.0 if isinstance(self._hi, float) else torch.full((3,), -1.0, device=tsdf.device)
+        size = occ.shape
+        self._strides = torch.tensor([size[1] * size[2], size[2], 1], dtype=torch.float32,
                                      device=tsdf.device)  # flat index in float32 is exact below 2^24 voxels
         self._offset = float(self._strides.sum())  # + 1 on each axis: the pad
         self.origin = torch.tensor(grid.origin, dtype=torch.float32, device=tsdf.device)
@@ -277,7 +295,9 @@ def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: to
     exact. Returns :class:`HandCounts`.
     """
     vs = lookup.voxel_size
-    R = T_world_tcp[:, :3, :3] / vs  # world rotation and voxel scaling in one
+    # world rotation and voxel scaling in one; a fresh contiguous tensor, as baddbmm's last bit can depend on
+    # its operands' layout
+    R = (T_world_tcp[:, :3, :3] / vs).contiguous()
     t = (T_world_tcp[:, :3, 3] - lookup.origin) / vs  # TCP in voxel-cell units
     shift = ((opening - MAX_WIDTH) / 2.0)[:, None] * R[:, :, 1]  # (M, 3) finger move along the closing axis
     bases = (t, t + shift, t - shift)  # palm, left finger, right finger: where each part's frame sits
@@ -289,10 +309,11 @@ def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: to
         if len(rows) == 0:
             break
         codes = torch.zeros(len(rows), dtype=torch.int32, device=R.device)
-        R_rows = R[rows]
+        every = len(rows) == len(R)  # no pose dropped yet: no need to gather
+        R_rows = R if every else R[rows]
         for points, base in zip(stage, bases):
             if len(points):
-                codes += _code_sums(lookup, points, base[rows], R_rows)
+                codes += _code_sums(lookup, points, base if every else base[rows], R_rows)
         blocked[rows] += codes >> (2 * _SHIFT)
         near[rows] += (codes >> _SHIFT) & _MASK
         doubtful[rows] += codes & _MASK
@@ -306,6 +327,8 @@ def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: to
 def _code_sums(lookup: OccupancyLookup, points: torch.Tensor, base: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     """(m,) int32 sums of the occupancy codes of ``points`` (P, 3), TCP frame, P <= _MASK, at m poses: R (m, 3, 3)
     rotation over voxel size, base (m, 3) the part's frame in voxel-cell units."""
+    if len(points) > _MASK:
+        raise ValueError(f"at most {_MASK} points a stage, got {len(points)}")
     out = []
     step = max(1, _CHUNK_POINTS // len(points))
     for a in range(0, len(R), step):

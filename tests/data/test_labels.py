@@ -213,3 +213,20 @@ def test_labels_made_before_the_merge_gap_read_as_gap_0(tmp_path):
     with pytest.raises(InputError, match=r"objects\.merge_gap \(0\.0 before, 2e-05 now\)"):
         label_meshes(CFG, "primitives", tmp_path, limit=1)
     assert label_meshes(override(CFG, **{"objects.merge_gap": 0.0}), "primitives", tmp_path, limit=1)["skipped"] == 1
+
+
+def test_unreadable_and_other_settings_items_are_named_together(tmp_path):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    runner = CliRunner()
+    args = ["label-meshes", "--objects", "primitives", "--out", str(tmp_path), "--limit", "2", "--no-png"]
+    assert runner.invoke(app, args + ["--max-pairs", "60"]).exit_code == 0
+    done = sorted((tmp_path / "labels").glob("*.h5"))
+    with h5py.File(done[0], "a") as f:
+        f.attrs["config"] = "{not json"  # damaged settings
+    res = runner.invoke(app, args + ["--max-pairs", "40"])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    assert "settings are not JSON" in res.output and "(1 finished item(s) cannot be read)" in res.output
+    assert "made with other settings: labels.max_pairs (60 before, 40 now) (1 finished item(s) differ)" in res.output

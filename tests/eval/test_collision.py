@@ -231,3 +231,20 @@ def test_counts_do_not_carry_between_fields_when_every_point_is_one_kind():
     near._occ.fill_(NEAR)  # every voxel near (a clearance that wide would take long to grow)
     c = count_hand_points(near, hand, T, torch.tensor([0.05]))
     assert (c.blocked.item(), c.doubtful.item(), c.near.item()) == (0, 0, len(hand))
+
+
+def test_points_far_outside_read_the_pad_they_clamp_to_on_any_grid_shape():
+    rng = np.random.default_rng(4)
+    for shape in ((20, 16, 12), (24, 24, 4)):  # the first repeats its shorter axes' pad layers, the second cannot
+        tsdf = torch.as_tensor(rng.choice([-1.0, 1.0], size=shape), dtype=torch.float32)
+        grid = grid_for(shape, origin=(0.0, 0.0, -0.009))  # the lowest three layers below the table
+        lookup = OccupancyLookup(tsdf, grid)
+        n = np.asarray(shape)
+        cell = rng.uniform(-8, n + 8, size=(4000, 3)).astype(np.float32)
+        idx = np.clip(np.floor(cell), -1, n).astype(int)  # the pad voxel a point clamps to, per axis
+        inside = ((idx >= 0) & (idx < n)).all(1)
+        want = np.zeros(len(cell), dtype=np.int64)
+        want[inside] = (tsdf.numpy()[tuple(idx[inside].T)] < 0) * BLOCKED
+        z_centre = grid.origin[2] + (idx[:, 2] + 0.5) * grid.voxel_size
+        want[~inside] = (z_centre[~inside] < 0) * BLOCKED
+        assert lookup.cells(torch.as_tensor(cell)).tolist() == want.tolist()

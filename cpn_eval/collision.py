@@ -174,12 +174,12 @@ class OccupancyLookup:
                     last = occ.narrow(axis, k + 1, 1)
                     occ = torch.cat([occ, last.expand(*[top - k if i == axis else m
                                                         for i, m in enumerate(occ.shape)])], dim=axis)
-            self._hi = float(top)
+            self._lo, self._hi = -1.0, float(top)
         else:
+            self._lo = torch.full((3,), -1.0, device=tsdf.device)
             self._hi = torch.tensor(n, dtype=torch.float32, device=tsdf.device)
         self._occ = occ.reshape(-1)
         self.obstacles = obstacles
-        self._lo = -1.0 if isinstance(self._hi, float) else torch.full((3,), -1.0, device=tsdf.device)
         size = occ.shape
         self._strides = torch.tensor([size[1] * size[2], size[2], 1], dtype=torch.float32,
                                      device=tsdf.device)  # flat index in float32 is exact below 2^24 voxels

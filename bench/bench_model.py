@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from cpn_data.config import PROJECT_ROOT, load_config  # noqa: E402
 from cpn_data.grid import Grid  # noqa: E402
 from cpn_train.hand_fit import HandFit  # noqa: E402
-from cpn_train.model import CPN, HAND_FIT_FEATURES  # noqa: E402
+from cpn_train.model import CPN, hand_fit_features  # noqa: E402
 
 
 def _inputs(cfg, batch: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
@@ -47,7 +47,7 @@ def _inputs(cfg, batch: int, device) -> tuple[torch.Tensor, torch.Tensor, torch.
     P = cfg.train.pairs_per_volume
     tsdf = torch.rand(batch, 1, *shape, generator=g) * 2 - 1  # (B, 1, nx, ny, nz)
     pairs = torch.rand(batch, P, 2, 3, generator=g) * (torch.tensor(shape, dtype=torch.float32) - 1)  # (B, P, 2, 3)
-    fit = torch.rand(batch, P, HAND_FIT_FEATURES, generator=g).to(device) if cfg.model.hand_fit else None
+    fit = torch.rand(batch, P, hand_fit_features(cfg.model), generator=g).to(device) if cfg.model.hand_fit else None
     labels = (torch.rand(batch, P, generator=g) < 0.5).float()
     return tsdf.to(device), pairs.to(device), fit, labels.to(device)
 
@@ -80,7 +80,7 @@ def forward_cpu(cfg, repeats: int) -> dict:
         finally:
             torch.set_num_threads(threads)
         if cfg.model.hand_fit:
-            hand_fit = HandFit(cfg.model.hand_fit, cfg)
+            hand_fit = HandFit(cfg.model.hand_fit, cfg, cfg.model.hand_fit_clearances)
             grid = Grid.from_config(cfg.tsdf)
             t = _times(lambda: hand_fit(tsdf[0, 0], grid, pairs[0]), repeats, 1)
             out["hand_fit_ms_median"] = round(statistics.median(t), 1)

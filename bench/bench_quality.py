@@ -184,7 +184,7 @@ def main() -> None:
     symmetries = args.symmetries or cfg.detect.symmetries
     model, meta = load_model(args.checkpoint)
     approaches = model.cfg.hand_fit or args.hand_fit
-    hand_fit = HandFit(approaches, cfg) if approaches else None
+    hand_fit = HandFit(approaches, cfg, model.cfg.hand_fit_clearances) if approaches else None
     files = scene_files(args.data)
     scenes = split_scenes(files, cfg.train.val_fraction)[1] if args.split == "val" else files
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes

@@ -200,6 +200,8 @@ class ModelConfig:
     pair_geometry: bool = False  # the MLP also reads the pair's vector p2 - p1 and its length (grasp axis and width)
     pair_normals: bool = True  # the MLP also reads the angles of the TSDF normals at the contacts with the contact line
     hand_fit: int = 8  # > 0: the MLP also reads along how many of this many approaches the hand fits (cpn_train.hand_fit)
+    hand_fit_clearances: tuple[float, ...] = ()  # with hand_fit: also the share of approaches whose hand keeps each
+    # of these distances (m) from blocked space (cpn_train.hand_fit)
     antialias: bool = False  # blur each stride-2 block's input (cpn_train.model.Blur3D): scores that do not depend on
     # where an object lies on the strides' lattice
     quality_head: bool = False  # a second output: the pair's antipodal quality on noise-free geometry, learned from
@@ -217,6 +219,9 @@ class ModelConfig:
         if not self.mlp or min(self.mlp) <= 0:
             raise ConfigError(f"model.mlp must be a non-empty list of positive widths, got {list(self.mlp)}")
         _nonnegative(self, "model", "stem", "blocks", "groups", "slope", "hand_fit")
+        if self.hand_fit_clearances and (not self.hand_fit or min(self.hand_fit_clearances) <= 0):
+            raise ConfigError(f"model.hand_fit_clearances must be positive distances (m) and needs model.hand_fit > 0, "
+                              f"got {list(self.hand_fit_clearances)} with hand_fit = {self.hand_fit}")
         if self.groups and any(w % self.groups for w in widths[:len(widths) - len(self.mlp)]):
             raise ConfigError(f"model.groups = {self.groups} must divide every stem, encoder and decoder width")
 
@@ -568,7 +573,8 @@ def load_config(path: str | Path | None = None) -> Config:
 ADDED_SETTINGS = {
     "objects.merge_gap": 0.0,
     "detect.thin_height": 0.0, "detect.thin_ray_min": 0.004,
-    "model.pair_geometry": False, "model.pair_normals": False, "model.hand_fit": 0, "model.antialias": False,
+    "model.pair_geometry": False, "model.pair_normals": False, "model.hand_fit": 0, "model.hand_fit_clearances": (),
+    "model.antialias": False,
     "model.quality_head": False,
     "train.natural_fraction": 0.0, "train.consistency": 0.0, "train.graded_positives": 0.0, "train.quality_loss": 0.0,
 }

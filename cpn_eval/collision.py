@@ -19,6 +19,7 @@ nothing is known there).
 """
 from __future__ import annotations
 
+import copy
 from typing import NamedTuple
 
 import numpy as np
@@ -141,7 +142,9 @@ class OccupancyLookup:
     when its centre lies below the table top (the pad of a shorter axis may be
     repeated outward, to the same effect; see the constructor). Lookups take points already in
     voxel-cell units, ``(x - origin) / voxel_size``, so a pose transform can
-    fold the scaling in (see :func:`count_occupied`).
+    fold the scaling in (see :func:`count_occupied`). ``near_source``: the
+    (nx, ny, nz) bool blocked voxels that the clearance is kept from (those a
+    voxel or more above the table top), for :func:`count_near_levels`.
     """
 
     def __init__(self, tsdf: torch.Tensor, grid: Grid, speckle: torch.Tensor | None = None,
@@ -158,11 +161,30 @@ class OccupancyLookup:
         inner = blocked.to(torch.int32) * BLOCKED
         if doubtful is not None:
             inner = torch.where(doubtful, DOUBTFUL, inner)
+        # the blocked voxels a hand keeps its clearance from: those a voxel or more above the table top
+        self.near_source = blocked & (z[1:-1] > TABLE_Z + grid.voxel_size)[None, None, :]
         if clearance > 0:  # near: within the clearance of a blocked voxel above the table
-            above = (z[1:-1] > TABLE_Z + grid.voxel_size)[None, None, :]
-            near = grow_blocked(blocked & above, clearance / grid.voxel_size) & ~blocked
+            near = grow_blocked(self.near_source, clearance / grid.voxel_size) & ~blocked
             inner = torch.where(near, NEAR, inner)
         occ[1:-1, 1:-1, 1:-1] = inner
+        self.obstacles = obstacles
+        self.origin = torch.tensor(grid.origin, dtype=torch.float32, device=tsdf.device)
+        self.voxel_size = float(grid.voxel_size)
+        self._set_table(occ)
+
+    def recoded(self, inner: torch.Tensor) -> "OccupancyLookup":
+        """A lookup of the same grid whose voxels hold the int32 codes ``inner`` (nx, ny, nz) instead, 0 outside
+        the grid, and no obstacles (:func:`count_near_levels` counts in its fields)."""
+        out = copy.copy(self)
+        out.obstacles = None
+        occ = inner.new_zeros([k + 2 for k in inner.shape])
+        occ[1:-1, 1:-1, 1:-1] = inner
+        out._set_table(occ)
+        return out
+
+    def _set_table(self, occ: torch.Tensor) -> None:
+        """Take the padded (nx + 2, ny + 2, nz + 2) int32 codes ``occ`` as the table that :meth:`cells` reads."""
+        n = tuple(k - 2 for k in occ.shape)
         # A point is clamped to [-1, n] on each axis. With one range for all axes, [-1, N] for the longest side
         # N, the clamp takes scalar bounds (several times faster than per-axis ones); the shorter axes' last
         # pad layer is then repeated out to N, which reads as the clamp to their own side did. Where that
@@ -176,16 +198,13 @@ class OccupancyLookup:
                                                         for i, m in enumerate(occ.shape)])], dim=axis)
             self._lo, self._hi = -1.0, float(top)
         else:
-            self._lo = torch.full((3,), -1.0, device=tsdf.device)
-            self._hi = torch.tensor(n, dtype=torch.float32, device=tsdf.device)
+            self._lo = torch.full((3,), -1.0, device=occ.device)
+            self._hi = torch.tensor(n, dtype=torch.float32, device=occ.device)
         self._occ = occ.reshape(-1)
-        self.obstacles = obstacles
         size = occ.shape
         self._strides = torch.tensor([size[1] * size[2], size[2], 1], dtype=torch.float32,
-                                     device=tsdf.device)  # flat index in float32 is exact below 2^24 voxels
+                                     device=occ.device)  # flat index in float32 is exact below 2^24 voxels
         self._offset = float(self._strides.sum())  # + 1 on each axis: the pad
-        self.origin = torch.tensor(grid.origin, dtype=torch.float32, device=tsdf.device)
-        self.voxel_size = float(grid.voxel_size)
 
     def cells(self, cell: torch.Tensor) -> torch.Tensor:
         """cell: (..., 3) points in voxel-cell units -> (...) int32 codes (BLOCKED, NEAR, DOUBTFUL or 0 free)."""
@@ -322,6 +341,25 @@ def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: to
         blocked = blocked + _obstacle_points(lookup.obstacles, hand, T_world_tcp, opening,
                                              rows if limit is None else rows[blocked <= limit])
     return HandCounts(blocked, doubtful, near)
+
+
+def count_near_levels(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: torch.Tensor, opening: torch.Tensor,
+                      clearances) -> torch.Tensor:
+    """(M, C) int64 hand points of each pose within each of C clearances (m) of a blocked voxel at least a voxel
+    above the table top (the lookup's near rule at that clearance, blocked voxels themselves included); points
+    outside the grid count for none. For a pose with no blocked point these are its near counts under
+    ``OccupancyLookup(..., clearance=c)``, read for up to three clearances in one pass (one code field each)."""
+    counts = []
+    for start in range(0, len(clearances), 3):
+        group = clearances[start:start + 3]
+        codes = torch.zeros(lookup.near_source.shape, dtype=torch.int32, device=lookup.near_source.device)
+        for c, field in zip(group, (DOUBTFUL, NEAR, BLOCKED)):
+            codes += grow_blocked(lookup.near_source, c / lookup.voxel_size).to(torch.int32) * field
+        fields = count_hand_points(lookup.recoded(codes), hand, T_world_tcp, opening)
+        counts += [fields.doubtful, fields.near, fields.blocked][:len(group)]
+    if not counts:
+        return torch.zeros((len(T_world_tcp), 0), dtype=torch.int64, device=T_world_tcp.device)
+    return torch.stack(counts, dim=1)
 
 
 def _code_sums(lookup: OccupancyLookup, points: torch.Tensor, base: torch.Tensor, R: torch.Tensor) -> torch.Tensor:

@@ -121,7 +121,7 @@ class CpnScorer:
         if self.model.cfg.hand_fit:
             from cpn_train.hand_fit import HandFit
 
-            self.hand_fit = HandFit(self.model.cfg.hand_fit, cfg)
+            self.hand_fit = HandFit(self.model.cfg.hand_fit, cfg, self.model.cfg.hand_fit_clearances)
 
     def check_volume(self, volume) -> None:
         """InputError when the volume's voxel size or truncation differ from the training grid's, or when
@@ -151,7 +151,7 @@ class CpnScorer:
             if self.hand_fit is not None:
                 if contacts.grid is None:
                     raise ValueError("a model with the hand-fit input needs the contacts' grid")
-                fit = self.hand_fit(x, contacts.grid, pairs)  # (P, 3)
+                fit = self.hand_fit(x, contacts.grid, pairs)  # (P, H)
             if self.learned_quality:
                 scores, quality = symmetric_scores(self.model, x, pairs, fit, self.symmetries, self._format,
                                                    quality=True)

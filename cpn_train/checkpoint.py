@@ -78,6 +78,7 @@ def model_config(state: dict, path: Path):
         model.setdefault("pair_geometry", False)  # checkpoints from before the settings read only the features
         model.setdefault("hand_fit", 0)
         model.setdefault("pair_normals", False)
+        model.setdefault("hand_fit_clearances", [])
         cfg = config_from_dict({"model": model, "tsdf": state["config"]["tsdf"]})
     except (ConfigError, KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{path}: checkpoint has bad settings ({exc})") from None
@@ -98,24 +99,27 @@ def load_weights(model: torch.nn.Module, state: dict, path: Path) -> None:
 
 
 def add_inputs(weights: dict, cfg: ModelConfig, pair_geometry: bool, hand_fit: int,
-               pair_normals: bool = False) -> tuple[dict, ModelConfig]:
+               pair_normals: bool = False, hand_fit_clearances=()) -> tuple[dict, ModelConfig]:
     """A checkpoint's weights and ModelConfig, given the extra inputs a profile asks for.
 
     For each input the weights lack and the arguments ask for (``pair_geometry``,
-    ``pair_normals``; ``hand_fit`` > 0 approaches), the first MLP layer gains
+    ``pair_normals``; ``hand_fit`` > 0 approaches; the clear shares of
+    ``hand_fit_clearances``, given to a model whose hand fit has none), the first MLP layer gains
     zero weights in that input's place (:meth:`cpn_train.model.CPN.classify`:
     features, then the 4 geometry numbers, the 3 normal angles, the 3 hand-fit
-    numbers), so the network scores every pair exactly as before and learns to
+    numbers, one per clearance), so the network scores every pair exactly as before and learns to
     use the input when trained on. Inputs the weights have already stay as they are.
     """
     w0 = w = weights["mlp.0.fc.weight"]  # (width, inputs)
     at = 2 * cfg.feature_dim  # where the next input's columns go
+    clearances = tuple(float(c) for c in hand_fit_clearances) if hand_fit or cfg.hand_fit else ()
     for name, value, size in (("pair_geometry", bool(pair_geometry), 4), ("pair_normals", bool(pair_normals),
-                              NORMAL_FEATURES), ("hand_fit", int(hand_fit), HAND_FIT_FEATURES)):  # column order
+                              NORMAL_FEATURES), ("hand_fit", int(hand_fit), HAND_FIT_FEATURES),
+                              ("hand_fit_clearances", clearances, len(clearances))):  # column order
         if value and not getattr(cfg, name):
             w = torch.cat([w[:, :at], w.new_zeros(w.shape[0], size), w[:, at:]], dim=1)
             cfg = dataclasses.replace(cfg, **{name: value})
-        at += size * bool(getattr(cfg, name))
+        at += len(getattr(cfg, name)) if name == "hand_fit_clearances" else size * bool(getattr(cfg, name))
     if w is w0:
         return weights, cfg
     return {**weights, "mlp.0.fc.weight": w}, cfg

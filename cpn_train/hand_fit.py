@@ -10,7 +10,14 @@ per pair that the detector's own collision test gives, computed from the TSDF
 
 - the share of the A approaches whose hand has no point in blocked space,
 - the share with no point in blocked or doubtful space,
-- the least share of doubtful points among the free approaches (1 if none is free).
+- the least share of doubtful points among the free approaches (1 if none is free);
+- with ``model.hand_fit_clearances`` (c1, c2, ...), for each c the share of the
+  approaches whose hand is free and has no point within c of a blocked voxel
+  (the detector's near rule, ``detect.clearance``, at that distance). A fused
+  surface lies a voxel or so inside the true one, and hand points 1.5 cm apart
+  step over thin gaps, so an approach that is free in the TSDF but grazes its
+  blocked space often collides with the true scene: these numbers tell most
+  such pairs apart (README, "Hand clearance").
 
 The approaches are the detector's (:func:`cpn_eval.poses.approach_arc` over
 the arc with z component at most ``detect.max_approach_z``, then the grasp
@@ -28,7 +35,7 @@ import torch
 from cpn_data.config import Config
 from cpn_data.grid import Grid
 from cpn_data.gripper import MAX_WIDTH
-from cpn_eval.collision import HandPoints, OccupancyLookup, count_hand_points
+from cpn_eval.collision import HandPoints, OccupancyLookup, count_hand_points, count_near_levels
 from cpn_eval.poses import DepthRule, approach_arc
 from cpn_eval.unknown import classify_unknown
 
@@ -41,13 +48,18 @@ class HandFit:
 
     approaches: A, the approaches tried per pair; cfg: the full
     :class:`cpn_data.config.Config` (``detect`` for the approach arc, the grasp
-    depth and the unknown-space rule; ``gripper.width_margin``).
+    depth and the unknown-space rule; ``gripper.width_margin``); clearances:
+    distances (m) of the clear shares (``model.hand_fit_clearances``), one
+    more number per pair each.
     """
 
-    def __init__(self, approaches: int, cfg: Config):
+    def __init__(self, approaches: int, cfg: Config, clearances=()):
         if approaches < 1:
             raise ValueError(f"hand fit needs at least one approach, got {approaches}")
+        if any(c <= 0 for c in clearances):
+            raise ValueError(f"hand-fit clearances must be positive, got {list(clearances)}")
         self.approaches = int(approaches)
+        self.clearances = tuple(float(c) for c in clearances)
         self.detect, self.margin = cfg.detect, float(cfg.gripper.width_margin)
         self._hands = {}
 
@@ -61,7 +73,8 @@ class HandFit:
     def __call__(self, tsdf: torch.Tensor, grid: Grid, pairs: torch.Tensor) -> torch.Tensor:
         """tsdf: (nx, ny, nz) float32 on the grid ``grid``; pairs: (P, 2, 3) continuous voxel coordinates.
 
-        Returns (P, 3) float32 on the TSDF's device: free share, strictly free share, least doubtful share.
+        Returns (P, 3 + C) float32 on the TSDF's device: free share, strictly free share, least doubtful share,
+        then the clear share at each of the C clearances.
         """
         d, A, device = self.detect, self.approaches, tsdf.device
         hand, rule = self._hand(device)
@@ -88,4 +101,12 @@ class HandFit:
         free = ((blocked == 0) & ok).view(P, A)
         strict = free & (doubtful == 0).view(P, A)
         share = torch.where(free, doubtful.view(P, A).float() / len(hand), torch.ones_like(free, dtype=torch.float32))
-        return torch.stack([free.float().mean(1), strict.float().mean(1), share.min(1).values], dim=1)
+        out = [free.float().mean(1), strict.float().mean(1), share.min(1).values]
+        if self.clearances:  # only the free poses can be clear
+            rows = torch.nonzero(free.view(-1)).squeeze(1)
+            close = count_near_levels(lookup, hand, T[rows], opening[rows].float(), self.clearances)  # (F, C)
+            for k in range(len(self.clearances)):
+                clear = torch.zeros(P * A, dtype=torch.bool, device=device)
+                clear[rows] = close[:, k] == 0
+                out.append(clear.view(P, A).float().mean(1))
+        return torch.stack(out, dim=1)

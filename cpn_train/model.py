@@ -38,7 +38,12 @@ import torch.nn.functional as F
 
 from cpn_data.config import ModelConfig
 
-HAND_FIT_FEATURES = 3  # numbers per pair that cpn_train.hand_fit.HandFit returns
+HAND_FIT_FEATURES = 3  # numbers per pair that cpn_train.hand_fit.HandFit returns, and one per hand-fit clearance
+
+
+def hand_fit_features(cfg: ModelConfig) -> int:
+    """Hand-fit numbers per pair a model of ``cfg`` reads (0 without the input)."""
+    return (HAND_FIT_FEATURES + len(cfg.hand_fit_clearances)) * (cfg.hand_fit > 0)
 NORMAL_FEATURES = 3  # numbers per pair that pair_normals returns
 
 
@@ -236,7 +241,7 @@ class CPN(nn.Module):
         E, L = len(cfg.encoder), cfg.feature_levels
         self.strides = [2 ** (E - 1 - l) for l in range(len(cfg.decoder))][-L:]  # of the levels read
         widths = [2 * cfg.feature_dim + 4 * cfg.pair_geometry + NORMAL_FEATURES * cfg.pair_normals
-                  + HAND_FIT_FEATURES * (cfg.hand_fit > 0)] + list(cfg.mlp)
+                  + hand_fit_features(cfg)] + list(cfg.mlp)
         self.mlp = nn.Sequential(*[MLPBlock(a, b, cfg.slope) for a, b in zip(widths[:-1], widths[1:])])
         self.head = nn.Linear(widths[-1], 1)
         self.quality = nn.Linear(widths[-1], 1) if cfg.quality_head else None
@@ -254,8 +259,9 @@ class CPN(nn.Module):
 
     def classify(self, feats: list[torch.Tensor], pairs: torch.Tensor, hand_fit: torch.Tensor | None = None,
                  with_quality: bool = False):
-        """feats from :meth:`encode`; pairs: (B, P, 2, 3) continuous voxel coordinates; hand_fit: (B, P, 3)
-        :class:`cpn_train.hand_fit.HandFit` numbers, needed exactly when ``cfg.hand_fit`` -> logits (B, P);
+        """feats from :meth:`encode`; pairs: (B, P, 2, 3) continuous voxel coordinates; hand_fit: (B, P, H)
+        :class:`cpn_train.hand_fit.HandFit` numbers (H = :func:`hand_fit_features`), needed exactly when
+        ``cfg.hand_fit`` -> logits (B, P);
         with ``with_quality`` (a model with ``cfg.quality_head``), (logits, quality logits), both (B, P)."""
         if with_quality and self.quality is None:
             raise ValueError("this model has no quality head (model.quality_head)")
@@ -265,7 +271,7 @@ class CPN(nn.Module):
         if pairs.ndim != 4 or pairs.shape[0] != B or pairs.shape[2:] != (2, 3):
             raise ValueError(f"pairs must be (B={B}, P, 2, 3), got {tuple(pairs.shape)}")
         P = pairs.shape[1]
-        want = (B, P, HAND_FIT_FEATURES) if self.cfg.hand_fit else None
+        want = (B, P, hand_fit_features(self.cfg)) if self.cfg.hand_fit else None
         if (None if hand_fit is None else tuple(hand_fit.shape)) != want:
             raise ValueError(f"hand_fit must be {want if want else 'None'} for this model, got "
                              f"{None if hand_fit is None else tuple(hand_fit.shape)}")
@@ -293,7 +299,7 @@ class CPN(nn.Module):
 
     def forward(self, tsdf: torch.Tensor, pairs: torch.Tensor, hand_fit: torch.Tensor | None = None,
                 with_quality: bool = False):
-        """tsdf: (B, 1, nx, ny, nz) float; pairs: (B, P, 2, 3) continuous voxel coordinates; hand_fit: (B, P, 3)
+        """tsdf: (B, 1, nx, ny, nz) float; pairs: (B, P, 2, 3) continuous voxel coordinates; hand_fit: (B, P, H)
         when ``cfg.hand_fit`` (see :meth:`classify`) -> logits (B, P), or (logits, quality logits) with
         ``with_quality``.
 

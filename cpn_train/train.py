@@ -303,13 +303,13 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
         model_cfg = model_config(start_from, init or last_path)[0] if start_from else cfg.model
         if init is not None and not state:  # inputs the profile asks for and the model lacks
             weights, model_cfg = add_inputs(start_from["model"], model_cfg, cfg.model.pair_geometry, cfg.model.hand_fit,
-                                            cfg.model.pair_normals)
+                                            cfg.model.pair_normals, cfg.model.hand_fit_clearances)
             weights, model_cfg = add_quality_head(weights, model_cfg, cfg.model.quality_head)
             start_from = {**start_from, "model": weights}
         torch.manual_seed(tc.seed)
         model = CPN(model_cfg).to(dev)
         if model_cfg.hand_fit:
-            train_set.hand_fit = val_set.hand_fit = HandFit(model_cfg.hand_fit, cfg)
+            train_set.hand_fit = val_set.hand_fit = HandFit(model_cfg.hand_fit, cfg, model_cfg.hand_fit_clearances)
         optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=tc.lr_decay)
         amp_dtype = None

@@ -91,6 +91,12 @@ def test_wrong_type_and_bad_value(tmp_path):
         load_config(p)
     p.write_text("[scene]\nhard_mismatch_angle = 10.0\nhard_mismatch_ratio = 0\n")  # off: not checked
     assert load_config(p).scene.hard_mismatch_ratio == 0
+    for text in ("[model]\nhand_fit_clearances = [0.003, 0.0]\n", "[model]\nhand_fit = 0\nhand_fit_clearances = [0.003]\n"):
+        p.write_text(text)  # a clearance of nothing, or clear shares without the hand fit
+        with pytest.raises(ConfigError, match="model.hand_fit_clearances must be positive distances"):
+            load_config(p)
+    p.write_text("[model]\nhand_fit_clearances = [0.003, 0.0045]\n")
+    assert load_config(p).model.hand_fit_clearances == (0.003, 0.0045)
     p.write_text("[labels\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(p)

@@ -5,7 +5,7 @@ import torch
 from cpn_data.gripper import PALM, collision_points, part_bounds
 from cpn_data.gripper import MAX_WIDTH
 from cpn_eval.collision import (BLOCKED, DOUBTFUL, NEAR, HandPoints, Obstacles, OccupancyLookup, count_hand_points,
-                                 count_occupied, grow_blocked)
+                                 count_near_levels, count_occupied, grow_blocked)
 from tests.eval.synthetic import cube_on_table, grid_for, tsdf_volume
 
 GRID = grid_for((64, 64, 48))
@@ -180,24 +180,34 @@ def _reference_counts(lookup, hand, T, opening):
     return (c == BLOCKED).sum(1), (c == DOUBTFUL).sum(1), (c == NEAR).sum(1)
 
 
-def test_staged_counts_are_exact_within_the_limit_and_lower_bounds_above_it():
+def _cube_beside_doubt():
+    """A 4 cm cube on the table with a doubtful block beside it: (cube volume, TSDF, doubtful mask)."""
     cube = cube_on_table(0.04, GRID, (0.096, 0.096))
     tsdf = cube.tensor().clone()
     doubtful = torch.zeros(GRID.shape, dtype=torch.bool)
-    doubtful[40:50, 20:40, 5:30] = True  # a doubtful block beside the cube
+    doubtful[40:50, 20:40, 5:30] = True
     tsdf[doubtful] = -1.0
-    lookup = OccupancyLookup(tsdf, cube.grid, doubtful=doubtful, clearance=0.0045)
-    rng = np.random.default_rng(3)
+    return cube, tsdf, doubtful
+
+
+def _random_poses(seed: int, n: int, lo, hi):
+    """(n, 4, 4) poses at uniform positions in the box lo-hi, approaching from above at random tilts, and (n,)
+    random openings."""
+    rng = np.random.default_rng(seed)
     poses = []
-    for _ in range(400):
+    for _ in range(n):
         z = rng.normal(size=3)
         z[2] = -abs(z[2]) - 0.3
         z /= np.linalg.norm(z)
         y = np.cross(z, rng.normal(size=3))
-        poses.append(_pose(rng.uniform([0.05, 0.05, 0.01], [0.15, 0.15, 0.09]), approach=z,
-                           closing=y / np.linalg.norm(y))[0])
-    T = torch.stack(poses)
-    opening = torch.as_tensor(rng.uniform(0.0, 0.08, size=len(T)), dtype=torch.float32)
+        poses.append(_pose(rng.uniform(lo, hi), approach=z, closing=y / np.linalg.norm(y))[0])
+    return torch.stack(poses), torch.as_tensor(rng.uniform(0.0, 0.08, size=n), dtype=torch.float32)
+
+
+def test_staged_counts_are_exact_within_the_limit_and_lower_bounds_above_it():
+    cube, tsdf, doubtful = _cube_beside_doubt()
+    lookup = OccupancyLookup(tsdf, cube.grid, doubtful=doubtful, clearance=0.0045)
+    T, opening = _random_poses(3, 400, [0.05, 0.05, 0.01], [0.15, 0.15, 0.09])
     hand = HandPoints(0.005)
     ref = _reference_counts(lookup, hand, T, opening)
     full = count_hand_points(lookup, hand, T, opening)
@@ -212,6 +222,26 @@ def test_staged_counts_are_exact_within_the_limit_and_lower_bounds_above_it():
             assert torch.equal(got[within], want[within])
             assert (got <= want).all()
         assert (part.blocked[~within] > limit).all()
+
+
+def test_near_levels_are_the_near_counts_of_each_clearance_for_free_poses():
+    """count_near_levels reads up to three clearances a pass; for every pose with no blocked point its counts
+    are the near counts of a lookup made with that clearance (doubtful voxels near the cube included), in
+    either group of a pass, and they grow with the clearance."""
+    cube, tsdf, doubtful = _cube_beside_doubt()
+    T, opening = _random_poses(5, 300, [0.05, 0.05, 0.02], [0.15, 0.15, 0.1])
+    hand = HandPoints(0.005)
+    clearances = (0.003, 0.0045, 0.0065, 0.009)  # two passes: three, then one
+    plain = OccupancyLookup(tsdf, cube.grid, doubtful=doubtful)
+    free = count_hand_points(plain, hand, T, opening).blocked == 0
+    levels = count_near_levels(plain, hand, T[free], opening[free], clearances)
+    assert levels.shape == (int(free.sum()), 4) and 40 < len(levels) < 280
+    for k, c in enumerate(clearances):
+        want = count_hand_points(OccupancyLookup(tsdf, cube.grid, doubtful=doubtful, clearance=c), hand, T[free],
+                                 opening[free]).near
+        assert torch.equal(levels[:, k], want), c
+    assert (levels[:, 1:] >= levels[:, :-1]).all() and (levels[:, 0] == 0).any() and (levels[:, 3] > 0).any()
+    assert count_near_levels(plain, hand, T, opening, ()).shape == (len(T), 0)
 
 
 def test_counts_do_not_carry_between_fields_when_every_point_is_one_kind():

@@ -85,6 +85,22 @@ def test_current_labels_checkpoint_matches_default_profile_and_learnt_the_grasp_
     assert s["across_x_8mm"] > 0.4
 
 
+# the default profile with the clear shares at 3, 4.5 and 6.5 mm, fine-tuned from the default on the joined-part
+# labels (docs/training_log.md: "Hand clearance"): not the default, as the clutter table was not made with it
+CLEAR_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_clear.pt")
+
+
+def test_clear_checkpoint_reads_the_clear_shares_and_learnt():
+    model, meta = load_model(CLEAR_CHECKPOINT)
+    assert meta["model_config"] == dataclasses.replace(load_config().model, hand_fit_clearances=(0.003, 0.0045, 0.0065))
+    assert model.mlp[0].fc.weight.shape[1] == 2 * model.cfg.feature_dim + 3 + 3 + 3
+    # its validation scenes carry the joined-part labels, where the default fine-tuned without the shares scored
+    # 0.702-0.714 over three epochs (docs/training_log.md: "Touching parts, three epochs")
+    assert meta["metrics"]["val_ap"] > 0.735 and meta["metrics"]["val_balanced_ap"] > 0.97
+    # the weights of the clear shares were learnt (they start at zero)
+    assert model.mlp[0].fc.weight[:, -3:].abs().max() > 0.05
+
+
 def _cube_scores(checkpoint, symmetries: bool = False) -> dict:
     """The checkpoint's scores of named pairs on an analytic 4 cm cube resting on the table, seen from the top;
     with ``symmetries``, (8,) scores per pair: the cube under each of the grid's turns and mirrors."""
@@ -101,7 +117,8 @@ def _cube_scores(checkpoint, symmetries: bool = False) -> dict:
     }
     u = torch.from_numpy(np.stack([vol.grid.world_to_voxel(np.array(p)) for p in pairs.values()]).astype(np.float32))
     tsdf = torch.as_tensor(np.asarray(vol.tsdf), dtype=torch.float32)
-    fit = HandFit(model.cfg.hand_fit, load_config())(tsdf, vol.grid, u)[None] if model.cfg.hand_fit else None
+    fit = HandFit(model.cfg.hand_fit, load_config(), model.cfg.hand_fit_clearances)(tsdf, vol.grid, u)[None] \
+        if model.cfg.hand_fit else None
     if symmetries:
         return dict(zip(pairs, symmetric_scores(model, tsdf, u, None if fit is None else fit[0], count=8,
                                                 each=True).T.tolist()))
@@ -109,7 +126,8 @@ def _cube_scores(checkpoint, symmetries: bool = False) -> dict:
         return dict(zip(pairs, torch.sigmoid(model(tsdf[None, None], u[None], fit))[0].tolist()))
 
 
-@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, HAND_FIT_CHECKPOINT], ids=["default", "hand_fit"])
+@pytest.mark.parametrize("checkpoint", [DEFAULT_CHECKPOINT, HAND_FIT_CHECKPOINT, CLEAR_CHECKPOINT],
+                         ids=["default", "hand_fit", "clear"])
 def test_shipped_checkpoint_scores_a_cube_sensibly(checkpoint):
     """Trained on fused scenes of procedural objects and primitives; an analytic 4 cm cube is new to it."""
     s = _cube_scores(checkpoint)

@@ -97,3 +97,32 @@ def test_missing_or_bad_checkpoint_names_the_file(tmp_path):
     torch.save(state, tmp_path / "mismatch.pt")
     with pytest.raises(InputError, match="mismatch.pt: weights do not match"):
         load_model(tmp_path / "mismatch.pt")
+
+
+def test_the_clear_shares_go_after_the_hand_fit_with_zero_weights(tmp_path):
+    """``hand_fit_clearances`` asked of a model with the hand fit: one zero column per clearance after the
+    three hand-fit columns, the same scores whatever the new numbers; asked of a model without the hand fit,
+    with it: both inputs, in that order; a model that has them keeps its own."""
+    torch.manual_seed(0)
+    fit_cfg = dataclasses.replace(TINY_MODEL, hand_fit=8)
+    fitted = CPN(fit_cfg).eval()
+    weights = {k: v.clone() for k, v in fitted.state_dict().items()}
+    tsdf, pairs = torch.rand(2, 1, 12, 10, 8) * 2 - 1, torch.rand(2, 9, 2, 3) * 7
+    fit = torch.rand(2, 9, 3)
+    clear, clear_cfg = add_inputs(weights, fit_cfg, pair_geometry=False, hand_fit=8, hand_fit_clearances=[0.003, 0.006])
+    assert clear_cfg == dataclasses.replace(fit_cfg, hand_fit_clearances=(0.003, 0.006))
+    w, w0 = clear["mlp.0.fc.weight"], weights["mlp.0.fc.weight"]
+    assert w.shape[1] == w0.shape[1] + 2 and w[:, -2:].abs().max() == 0 and torch.equal(w[:, :-2], w0)
+    model = CPN(clear_cfg).eval()
+    model.load_state_dict(clear)
+    with torch.no_grad():
+        five = torch.cat([fit, torch.rand(2, 9, 2)], dim=-1)
+        torch.testing.assert_close(model(tsdf, pairs, five), fitted(tsdf, pairs, fit), atol=1e-6, rtol=0)
+        with pytest.raises(ValueError, match=r"hand_fit must be \(2, 9, 5\)"):
+            model(tsdf, pairs, fit)  # the three numbers alone are not enough
+    assert add_inputs(clear, clear_cfg, False, 8, hand_fit_clearances=[0.01])[0] is clear  # has its own
+    plain = CPN(TINY_MODEL).state_dict()
+    both, both_cfg = add_inputs(plain, TINY_MODEL, False, 8, hand_fit_clearances=[0.004])
+    assert both_cfg == dataclasses.replace(TINY_MODEL, hand_fit=8, hand_fit_clearances=(0.004,))
+    assert both["mlp.0.fc.weight"].shape[1] == plain["mlp.0.fc.weight"].shape[1] + 4
+    assert add_inputs(plain, TINY_MODEL, False, 0, hand_fit_clearances=[0.004])[0] is plain  # needs the hand fit

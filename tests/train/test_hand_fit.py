@@ -1,5 +1,6 @@
 """cpn_train/hand_fit.py: the hand-fit numbers on a synthetic TSDF of a box on the table."""
 import numpy as np
+import pytest
 import torch
 
 from cpn_data.config import load_config
@@ -45,3 +46,22 @@ def test_unseen_space_around_the_box_is_doubtful_not_free():
     tsdf[z > 0.09] = -1.0  # the space above 9 cm was never seen
     free, strict, doubt = HandFit(8, load_config(None))(tsdf, GRID, _pair())[0].tolist()
     assert free >= 0.5 and strict < free and 0.0 < doubt < 1.0
+
+
+def test_clear_shares_keep_the_three_numbers_and_shrink_with_the_clearance():
+    """The clear shares come after the three numbers, which do not change; an approach is clear at c when
+    it is free and no hand point lies within c of a blocked voxel, so the shares fall as c grows: under a
+    voxel (nothing is within it but blocked voxels themselves) every free approach is clear, at 3 mm fewer
+    but some (the hand opens 1 cm wider than the box on each side), at 12 mm (beyond the fingers' 1 cm gap
+    to the box) none. An approach that is not free is not clear."""
+    cfg = load_config(None)
+    plain = HandFit(8, cfg)(_tsdf(ring=False), GRID, _pair())
+    fit = HandFit(8, cfg, (0.001, 0.003, 0.012))(_tsdf(ring=False), GRID, _pair())
+    assert fit.shape == (1, 6)
+    torch.testing.assert_close(fit[:, :3], plain)
+    free, under, at3, at12 = fit[0, 0].item(), fit[0, 3].item(), fit[0, 4].item(), fit[0, 5].item()
+    assert free >= 0.5 and under == free and 0.0 < at3 <= free and at12 == 0.0
+    walled = HandFit(8, cfg, (0.003,))(_tsdf(ring=True), GRID, _pair())
+    torch.testing.assert_close(walled[0], torch.tensor([0.0, 0.0, 1.0, 0.0]))  # not free, so not clear
+    with pytest.raises(ValueError, match="clearances must be positive"):
+        HandFit(8, cfg, (0.0,))

@@ -80,7 +80,7 @@ def forward_cpu(cfg, repeats: int) -> dict:
         finally:
             torch.set_num_threads(threads)
         if cfg.model.hand_fit:
-            hand_fit = HandFit(cfg.model.hand_fit, cfg, cfg.model.hand_fit_clearances)
+            hand_fit = HandFit.of_model(cfg.model, cfg)
             grid = Grid.from_config(cfg.tsdf)
             t = _times(lambda: hand_fit(tsdf[0, 0], grid, pairs[0]), repeats, 1)
             out["hand_fit_ms_median"] = round(statistics.median(t), 1)

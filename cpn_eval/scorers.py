@@ -121,7 +121,7 @@ class CpnScorer:
         if self.model.cfg.hand_fit:
             from cpn_train.hand_fit import HandFit
 
-            self.hand_fit = HandFit(self.model.cfg.hand_fit, cfg, self.model.cfg.hand_fit_clearances)
+            self.hand_fit = HandFit.of_model(self.model.cfg, cfg)
 
     def check_volume(self, volume) -> None:
         """InputError when the volume's voxel size or truncation differ from the training grid's, or when

@@ -119,7 +119,7 @@ def add_inputs(weights: dict, cfg: ModelConfig, pair_geometry: bool, hand_fit: i
         if value and not getattr(cfg, name):
             w = torch.cat([w[:, :at], w.new_zeros(w.shape[0], size), w[:, at:]], dim=1)
             cfg = dataclasses.replace(cfg, **{name: value})
-        at += len(getattr(cfg, name)) if name == "hand_fit_clearances" else size * bool(getattr(cfg, name))
+        at += size * bool(getattr(cfg, name))  # (the clear shares come last: nothing reads past them)
     if w is w0:
         return weights, cfg
     return {**weights, "mlp.0.fc.weight": w}, cfg

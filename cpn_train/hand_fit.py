@@ -63,6 +63,11 @@ class HandFit:
         self.detect, self.margin = cfg.detect, float(cfg.gripper.width_margin)
         self._hands = {}
 
+    @classmethod
+    def of_model(cls, model_cfg, cfg: Config) -> "HandFit":
+        """The hand fit a model of ``model_cfg`` (:class:`cpn_data.config.ModelConfig`, ``hand_fit`` > 0) reads."""
+        return cls(model_cfg.hand_fit, cfg, model_cfg.hand_fit_clearances)
+
     def _hand(self, device: torch.device) -> tuple[HandPoints, DepthRule]:
         if device not in self._hands:
             hand = HandPoints(SPACING, device)

@@ -38,13 +38,13 @@ import torch.nn.functional as F
 
 from cpn_data.config import ModelConfig
 
-HAND_FIT_FEATURES = 3  # numbers per pair that cpn_train.hand_fit.HandFit returns, and one per hand-fit clearance
+HAND_FIT_FEATURES = 3  # numbers per pair that cpn_train.hand_fit.HandFit returns before its clear shares
+NORMAL_FEATURES = 3  # numbers per pair that pair_normals returns
 
 
 def hand_fit_features(cfg: ModelConfig) -> int:
-    """Hand-fit numbers per pair a model of ``cfg`` reads (0 without the input)."""
+    """Hand-fit numbers per pair a model of ``cfg`` reads: the three, one per clearance (0 without the input)."""
     return (HAND_FIT_FEATURES + len(cfg.hand_fit_clearances)) * (cfg.hand_fit > 0)
-NORMAL_FEATURES = 3  # numbers per pair that pair_normals returns
 
 
 def level_coordinate(u: torch.Tensor, stride: int) -> torch.Tensor:

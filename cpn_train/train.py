@@ -309,7 +309,7 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
         torch.manual_seed(tc.seed)
         model = CPN(model_cfg).to(dev)
         if model_cfg.hand_fit:
-            train_set.hand_fit = val_set.hand_fit = HandFit(model_cfg.hand_fit, cfg, model_cfg.hand_fit_clearances)
+            train_set.hand_fit = val_set.hand_fit = HandFit.of_model(model_cfg, cfg)
         optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
         scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=tc.lr_decay)
         amp_dtype = None

@@ -117,8 +117,7 @@ def _cube_scores(checkpoint, symmetries: bool = False) -> dict:
     }
     u = torch.from_numpy(np.stack([vol.grid.world_to_voxel(np.array(p)) for p in pairs.values()]).astype(np.float32))
     tsdf = torch.as_tensor(np.asarray(vol.tsdf), dtype=torch.float32)
-    fit = HandFit(model.cfg.hand_fit, load_config(), model.cfg.hand_fit_clearances)(tsdf, vol.grid, u)[None] \
-        if model.cfg.hand_fit else None
+    fit = HandFit.of_model(model.cfg, load_config())(tsdf, vol.grid, u)[None] if model.cfg.hand_fit else None
     if symmetries:
         return dict(zip(pairs, symmetric_scores(model, tsdf, u, None if fit is None else fit[0], count=8,
                                                 each=True).T.tolist()))

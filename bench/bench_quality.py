@@ -9,7 +9,7 @@ baseline, the friction-cone threshold of the labels, quality >= 1 - atan(mu) / 9
 on all pairs, at the data's own class balance, and on a balanced resample.
 
 Usage: python bench/bench_quality.py --data OUT [--data OUT2 ...] --checkpoint RUN/checkpoints/best.pt
-       [--split val|all] [--hand-fit A] [--symmetries K] [--markdown]
+       [--split val|all] [--hand-fit A] [--symmetries K] [--clearances C1,C2,...] [--markdown]
 Prints one JSON object: all pairs, and per view count (tsdf/<n>) and per object
 count, and ``by_negative_kind``: which negatives the scorers mistake for
 positives. That needs the kind of each negative, which a scene file records
@@ -25,6 +25,15 @@ hand-fit numbers (:mod:`cpn_train.hand_fit`), ``hand_fit`` gives the AP of the
 share of free approaches alone and of the CPN's scores kept only where an
 approach is free, and ``by_negative_kind`` the share of each kind that has a
 free approach.
+
+``--clearances C1,C2,...`` (metres) asks what the clear shares of
+``model.hand_fit_clearances`` would add before any training with them
+(README, "Hand clearance"): ``clearances`` gives, per clearance, the share of
+the positives and of each negative kind with a clear approach and the AP of
+the clear share alone, and ``cross_fitted_ap`` the AP of a logistic fit of
+the CPN's logit alone, with each share and with all of them
+(:func:`cpn_train.metrics.cross_fitted_ap`: fitted on the even scenes and
+scored on the odd ones, then the other way round).
 
 ``ranking`` says how well each ranking orders the pairs by how antipodal they
 truly are: the rank correlation (Spearman) with the pair's quality on the
@@ -61,7 +70,7 @@ from cpn_eval.volume import Sampler  # noqa: E402
 from cpn_train.checkpoint import load_model  # noqa: E402
 from cpn_train.dataset import scene_files, split_scenes  # noqa: E402
 from cpn_train.hand_fit import HandFit  # noqa: E402
-from cpn_train.metrics import average_precision, balanced_resample  # noqa: E402
+from cpn_train.metrics import average_precision, balanced_resample, cross_fitted_ap  # noqa: E402
 from cpn_train.pair_quality import clean_pair_quality  # noqa: E402
 from cpn_train.symmetry import COUNTS, symmetric_scores  # noqa: E402
 
@@ -148,6 +157,37 @@ def kind_report(cpn: np.ndarray, anti: np.ndarray, kinds: np.ndarray, free: np.n
     return out
 
 
+def _clearances(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"want metres separated by commas, got {text!r}") from None
+    if not values or any(not 0 < v < 0.1 for v in values):
+        raise argparse.ArgumentTypeError(f"clearances must lie in (0, 0.1) m, got {text!r}")
+    return values
+
+
+def clearance_report(clearances, cpn: np.ndarray, labels: np.ndarray, kinds: np.ndarray, clear: np.ndarray,
+                     scene: np.ndarray) -> dict:
+    """What the (P, C) clear shares at the C clearances tell: alone, per negative kind, and beside the CPN's
+    (P,) scores in a logistic fit scored on other scenes (``scene``, (P,) scene indices)."""
+    pos, has = labels > 0, clear > 0
+    p = np.clip(cpn, 1e-6, 1 - 1e-6)
+    logit = (np.log(p) - np.log1p(-p))[:, None]
+    names = [f"{1000 * c:g}_mm" for c in clearances]
+    out = {"clearances": list(clearances),
+           "positives_with_clear_approach": dict(zip(names, np.round(has[pos].mean(0), 4).tolist())),
+           "with_clear_approach": {name: dict(zip(names, np.round(has[kinds == i].mean(0), 4).tolist()))
+                                   for i, name in enumerate(NEGATIVE_KINDS, start=1) if (kinds == i).any()},
+           "share_ap": {n: round(average_precision(clear[:, k], labels), 4) for k, n in enumerate(names)},
+           "cross_fitted_ap": {"cpn_logit": cross_fitted_ap(logit, labels, scene)}}
+    for k, name in enumerate(names):
+        out["cross_fitted_ap"][f"with_{name}"] = cross_fitted_ap(np.c_[logit, clear[:, k]], labels, scene)
+    if len(names) > 1:
+        out["cross_fitted_ap"]["with_all"] = cross_fitted_ap(np.c_[logit, clear], labels, scene)
+    return out
+
+
 def markdown(result: dict) -> str:
     """The AP table: one row per group (all, per view count, per object count)."""
     rows = ["| volumes | pairs | positives | CPN AP (natural) | antipodal AP (natural) | CPN accuracy (natural) "
@@ -176,6 +216,9 @@ def main() -> None:
     ap.add_argument("--symmetries", type=int, choices=COUNTS, default=None,
                     help="average the CPN's scores over this many of the grid's symmetries (default: the "
                          "config's detect.symmetries)")
+    ap.add_argument("--clearances", type=_clearances, default=(), metavar="C1,C2,...",
+                    help="also report what the clear shares at these clearances (m) tell, alone and beside the "
+                         "CPN's logit (module docstring)")
     ap.add_argument("--markdown", action="store_true", help="also print the table to stderr")
     args = ap.parse_args()
     args.data = args.data or [Path(__file__).resolve().parent.parent / "out" / "demo"]
@@ -185,11 +228,14 @@ def main() -> None:
     model, meta = load_model(args.checkpoint)
     approaches = model.cfg.hand_fit or args.hand_fit
     hand_fit = HandFit(approaches, cfg, model.cfg.hand_fit_clearances) if approaches else None
+    reused = tuple(args.clearances) == tuple(model.cfg.hand_fit_clearances)  # the model's own numbers hold them
+    clear_fit = None if not args.clearances or reused else HandFit(approaches or 8, cfg, args.clearances)
     files = scene_files(args.data)
     scenes = split_scenes(files, cfg.train.val_fraction)[1] if args.split == "val" else files
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
     cpn, anti, labels, views, objects, kinds, free, learned, clean, volume = [], [], [], [], [], [], [], [], [], []
-    for path in scenes:
+    clear, scene_id = [], []
+    for s_index, path in enumerate(scenes):
         num_objects = len(scene_object_names(path))
         label_stats = scene_stats(path).get("label_stats", {})
         scene_pairs = []  # of all the scene's volumes, for one smoothing of its tsdf_clean
@@ -209,6 +255,11 @@ def main() -> None:
             scene_pairs.append(pairs)
             volume.append(np.full(len(pairs), len(volume)))
             free.append(fit[:, 0].numpy() if fit is not None else np.zeros(0))
+            if args.clearances:
+                shares = fit if reused else clear_fit(torch.from_numpy(tsdf), grid,
+                                                      torch.from_numpy(pairs.astype(np.float32)))
+                clear.append(shares[:, 3:].numpy())
+            scene_id.append(np.full(len(pairs), s_index))
             anti.append(antipodal_scores(tsdf, pairs, cfg))
             views.append(np.full(len(pairs), int(n)))
             objects.append(np.full(len(pairs), num_objects))
@@ -242,6 +293,9 @@ def main() -> None:
         result["hand_fit"] = {"approaches": approaches, "model_reads_them": bool(model.cfg.hand_fit),
                               "free_share_ap": round(average_precision(free, labels), 4),
                               "cpn_ap_where_free": round(average_precision(cpn * (free > 0), labels), 4)}
+    if args.clearances:
+        result["clearances"] = clearance_report(args.clearances, cpn, labels, kinds, np.concatenate(clear),
+                                                np.concatenate(scene_id))
     print(json.dumps(result, indent=1))
     if args.markdown:
         print(markdown(json.loads(json.dumps(result))), file=sys.stderr)

@@ -1,4 +1,5 @@
-"""Binary classification metrics (numpy) and the training curves figure."""
+"""Binary classification metrics (numpy), a logistic fit for what extra inputs could add, and the training
+curves figure."""
 from __future__ import annotations
 
 import math
@@ -68,6 +69,42 @@ def natural_and_balanced(logits: np.ndarray, labels: np.ndarray, pos_weight: flo
     idx = balanced_resample(labels)
     out.update({f"balanced_{k}": v for k, v in binary_metrics(logits[idx], labels[idx], pos_weight).items()})
     out["positive_share"] = float(np.mean(labels > 0.5)) if len(labels) else float("nan")
+    return out
+
+
+def logistic_fit(features: np.ndarray, labels: np.ndarray, iterations: int = 30, ridge: float = 1e-6) -> np.ndarray:
+    """(F + 1,) weights, bias last, of a logistic regression of (N,) 0/1 labels on (N, F) features.
+
+    Newton's method on the mean log-loss with a small ridge on the weights (not the bias), so separable or
+    constant features stay finite. For a handful of features over millions of pairs: F <= 10 or so.
+    """
+    x = np.c_[np.asarray(features, dtype=np.float64).reshape(len(labels), -1), np.ones(len(labels))]
+    y = np.asarray(labels, dtype=np.float64).ravel()
+    penalty = np.full(x.shape[1], ridge)
+    penalty[-1] = 0.0
+    w = np.zeros(x.shape[1])
+    for _ in range(iterations):
+        p = 1 / (1 + np.exp(-np.clip(x @ w, -50, 50)))
+        grad = x.T @ (p - y) / len(y) + penalty * w
+        hess = (x * (p * (1 - p))[:, None]).T @ x / len(y) + np.diag(penalty + 1e-12)
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.max(np.abs(step)) < 1e-9:
+            break
+    return w
+
+
+def cross_fitted_ap(features: np.ndarray, labels: np.ndarray, groups: np.ndarray) -> list[float]:
+    """AP of a :func:`logistic_fit` scored on pairs it was not fitted on: [fitted on the even groups and scored
+    on the odd ones, the other way round]. features: (N, F); labels, groups: (N,), groups integer (say, scene
+    indices, so that the views of one scene stay on one side)."""
+    x = np.asarray(features, dtype=np.float64).reshape(len(labels), -1)
+    labels = np.asarray(labels).ravel() > 0.5
+    even = np.asarray(groups).ravel() % 2 == 0
+    out = []
+    for fit, score in ((even, ~even), (~even, even)):
+        w = logistic_fit(x[fit], labels[fit])
+        out.append(round(average_precision(x[score] @ w[:-1], labels[score]), 4))
     return out
 
 

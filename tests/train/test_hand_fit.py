@@ -65,3 +65,32 @@ def test_clear_shares_keep_the_three_numbers_and_shrink_with_the_clearance():
     torch.testing.assert_close(walled[0], torch.tensor([0.0, 0.0, 1.0, 0.0]))  # not free, so not clear
     with pytest.raises(ValueError, match="clearances must be positive"):
         HandFit(8, cfg, (0.0,))
+
+
+def test_bench_quality_clearance_report_known_answers():
+    """bench_quality --clearances: shares with a clear approach, and a logistic gain only from a share that
+    tells the collisions apart."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_quality", Path(__file__).resolve().parents[2] / "bench" / "bench_quality.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rng = np.random.default_rng(0)
+    n = 20000
+    kinds = rng.choice([0, 1, 2], size=n, p=[0.1, 0.5, 0.4])  # positives, collisions, labelled 0
+    labels = (kinds == 0).astype(np.uint8)
+    cpn = 1 / (1 + np.exp(-(2.0 * labels - 1.5 + rng.normal(scale=1.5, size=n))))
+    telling = np.where(kinds == 1, 0.0, rng.choice([0.25, 0.5], size=n))  # no collision has a clear approach
+    blind = rng.choice([0.0, 0.5], size=n)
+    out = bench.clearance_report((0.003, 0.0045), cpn, labels, kinds, np.c_[telling, blind], np.arange(n) // 50)
+    assert out["positives_with_clear_approach"] == {"3_mm": 1.0, "4.5_mm": pytest.approx(0.5, abs=0.05)}
+    assert out["with_clear_approach"]["collision"]["3_mm"] == 0.0
+    assert out["with_clear_approach"]["label"]["3_mm"] == 1.0
+    fitted = out["cross_fitted_ap"]
+    assert min(fitted["with_3_mm"]) > max(fitted["cpn_logit"]) + 0.05
+    assert max(abs(a - b) for a, b in zip(fitted["with_4.5_mm"], fitted["cpn_logit"])) < 0.02
+    assert min(fitted["with_all"]) > max(fitted["cpn_logit"]) + 0.05
+    with pytest.raises(Exception, match="clearances must lie in"):
+        bench._clearances("0.003,0")

@@ -1,11 +1,11 @@
-"""cpn_train/metrics.py: average precision, binary metrics, BCE, curves."""
+"""cpn_train/metrics.py: average precision, binary metrics, BCE, the logistic check, curves."""
 import math
 
 import numpy as np
 import torch
 
-from cpn_train.metrics import (average_precision, balanced_resample, bce_with_logits, binary_metrics, json_safe,
-                               natural_and_balanced, plot_curves)
+from cpn_train.metrics import (average_precision, balanced_resample, bce_with_logits, binary_metrics, cross_fitted_ap,
+                               json_safe, logistic_fit, natural_and_balanced, plot_curves)
 
 
 def test_average_precision_known_answers():
@@ -64,3 +64,31 @@ def test_metric_rows_drop_a_line_cut_short(tmp_path):
     p = tmp_path / "metrics.jsonl"
     p.write_text('{"epoch": 1, "val_ap": 0.5}\n{"epoch": 2, "val_ap": 0.6}\n{"epoch": 3, "va')
     assert [r["epoch"] for r in _metric_rows(p)] == [1, 2]
+
+
+def test_logistic_fit_recovers_known_weights():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(200000, 2))
+    labels = rng.random(200000) < 1 / (1 + np.exp(-(1.5 * x[:, 0] - 0.5 * x[:, 1] - 2.0)))
+    w = logistic_fit(x, labels)
+    assert np.allclose(w, [1.5, -0.5, -2.0], atol=0.05)
+    # separable data stays finite, and a constant feature gets no weight beside the bias
+    w = logistic_fit(np.c_[np.r_[-np.ones(50), np.ones(50)], np.ones(100)], np.r_[np.zeros(50), np.ones(50)])
+    assert np.all(np.isfinite(w)) and w[0] > 5
+
+
+def test_cross_fitted_ap_gains_only_from_an_informative_feature():
+    rng = np.random.default_rng(1)
+    n = 40000
+    labels = rng.random(n) < 0.1
+    weak = labels + rng.normal(scale=1.5, size=n)  # a noisy score
+    extra = labels + rng.normal(scale=1.5, size=n)  # independent evidence of the same label
+    noise = rng.normal(size=n)
+    groups = np.arange(n) // 100
+    alone = cross_fitted_ap(weak[:, None], labels, groups)
+    assert alone == [round(average_precision(weak[groups % 2 == 1], labels[groups % 2 == 1]), 4),
+                     round(average_precision(weak[groups % 2 == 0], labels[groups % 2 == 0]), 4)]
+    both = cross_fitted_ap(np.c_[weak, extra], labels, groups)
+    useless = cross_fitted_ap(np.c_[weak, noise], labels, groups)
+    assert min(both) > max(alone) + 0.05
+    assert max(abs(u - a) for u, a in zip(useless, alone)) < 0.01

@@ -59,7 +59,9 @@ def _rerender(sc, labels_dir: Path):
 
     if not labels_dir.is_dir():
         raise CpnError(f"labels folder {labels_dir} not found (pass --labels)")
-    cfg = config_from_dict({k: sc.config[k] for k in ("tsdf", "scene") if k in sc.config})  # what it needs
+    # what it needs; not the object counts, which play no part here and may lie outside today's bound
+    scene = {k: v for k, v in sc.config.get("scene", {}).items() if k != "num_objects"}
+    cfg = config_from_dict({"tsdf": sc.config.get("tsdf", {}), "scene": scene})
     labels = [load_object(labels_dir, n) for n in sc.names]
     with World() as world:
         world.add_tray(scene_tray(cfg))

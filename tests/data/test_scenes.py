@@ -280,6 +280,12 @@ def test_show_scene_finds_the_labels_from_another_folder_and_says_what_it_cannot
     monkeypatch.chdir(tmp_path)
     res = runner.invoke(app, ["show-scene", str(scene), "--out", "png"])
     assert res.exit_code == 0 and "warning" not in res.stderr, res.output
+    config = dict(store.read_scene(scene).config)  # made when the object counts had no bound
+    config["scene"] = dict(config["scene"], num_objects=[150])
+    with h5py.File(scene, "r+") as f:
+        f.attrs["config"] = json.dumps(config)
+    res = runner.invoke(app, ["show-scene", str(scene), "--out", "png"])
+    assert res.exit_code == 0 and "warning" not in res.stderr, res.output
     res = runner.invoke(app, ["show-scene", str(scene), "--out", "png", "--labels", "nowhere"])
     assert res.exit_code == 2 and "error: --labels nowhere: not a folder" in res.output  # a given folder must exist
     stats = dict(store.read_scene(scene).stats, labels_dir=str(tmp_path / "moved"))  # the recorded one is gone

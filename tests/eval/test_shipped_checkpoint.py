@@ -86,7 +86,8 @@ def test_current_labels_checkpoint_matches_default_profile_and_learnt_the_grasp_
 
 
 # the default profile with the clear shares at 3, 4.5 and 6.5 mm, fine-tuned from the default on the joined-part
-# labels (docs/training_log.md: "Hand clearance"): not the default, as the clutter table was not made with it
+# labels, two epochs on half the training scenes, then two on all of them (docs/training_log.md: "Hand clearance"
+# and "Hand clearance, on all the data"): not the default, as the clutter table was not made with it
 CLEAR_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_clear.pt")
 
 
@@ -94,9 +95,10 @@ def test_clear_checkpoint_reads_the_clear_shares_and_learnt():
     model, meta = load_model(CLEAR_CHECKPOINT)
     assert meta["model_config"] == dataclasses.replace(load_config().model, hand_fit_clearances=(0.003, 0.0045, 0.0065))
     assert model.mlp[0].fc.weight.shape[1] == 2 * model.cfg.feature_dim + 3 + 3 + 3
-    # its validation scenes carry the joined-part labels, where the default fine-tuned without the shares scored
-    # 0.702-0.714 over three epochs (docs/training_log.md: "Touching parts, three epochs")
-    assert meta["metrics"]["val_ap"] > 0.735 and meta["metrics"]["val_balanced_ap"] > 0.97
+    # its validation scenes (120 of the 1198 joined-part scenes) gave 0.762 and 0.770 after the two epochs on all of
+    # them; on half of them the default fine-tuned without the shares scored 0.702-0.714 over three epochs
+    # (docs/training_log.md: "Touching parts, three epochs")
+    assert meta["metrics"]["val_ap"] > 0.765 and meta["metrics"]["val_balanced_ap"] > 0.975
     # the weights of the clear shares were learnt (they start at zero)
     assert model.mlp[0].fc.weight[:, -3:].abs().max() > 0.05
 

@@ -21,7 +21,8 @@ the grid's 8 turns and mirrors (:mod:`cpn_train.symmetry`; ``by_symmetry``
 then gives the AP under each one alone), ``--split val`` the validation scenes of ``cpn train``'s split
 (give the same ``--data`` folders as the training run), ``--markdown`` also
 prints the table to stderr. With ``--hand-fit A``, or a model that reads the
-hand-fit numbers (:mod:`cpn_train.hand_fit`), ``hand_fit`` gives the AP of the
+hand-fit numbers (:mod:`cpn_train.hand_fit`), or ``--clearances`` (then 8
+approaches unless a model or ``--hand-fit`` gives A), ``hand_fit`` gives the AP of the
 share of free approaches alone and of the CPN's scores kept only where an
 approach is free, and ``by_negative_kind`` the share of each kind that has a
 free approach.
@@ -226,10 +227,13 @@ def main() -> None:
     torch.set_num_threads(2)
     symmetries = args.symmetries or cfg.detect.symmetries
     model, meta = load_model(args.checkpoint)
-    approaches = model.cfg.hand_fit or args.hand_fit
-    hand_fit = HandFit(approaches, cfg, model.cfg.hand_fit_clearances) if approaches else None
-    reused = tuple(args.clearances) == tuple(model.cfg.hand_fit_clearances)  # the model's own numbers hold them
-    clear_fit = None if not args.clearances or reused else HandFit(approaches or 8, cfg, args.clearances)
+    approaches = model.cfg.hand_fit or args.hand_fit or (8 if args.clearances else 0)
+    # one hand fit for the model's numbers and the asked-for clear shares: the model's clearances, then the others
+    own = tuple(model.cfg.hand_fit_clearances)
+    fit_clearances = own + tuple(c for c in args.clearances if c not in own)
+    model_columns = 3 + len(own)  # what the model reads
+    report_columns = [3 + fit_clearances.index(c) for c in args.clearances]
+    hand_fit = HandFit(approaches, cfg, fit_clearances) if approaches else None
     files = scene_files(args.data)
     scenes = split_scenes(files, cfg.train.val_fraction)[1] if args.split == "val" else files
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
@@ -248,17 +252,15 @@ def main() -> None:
             labels.append(np.r_[np.ones(len(pos)), np.zeros(len(neg))].astype(np.uint8))
             fit = hand_fit(torch.from_numpy(tsdf), grid, torch.from_numpy(pairs.astype(np.float32))) \
                 if hand_fit is not None else None
-            scores, quality = cpn_scores(model, tsdf, pairs, fit, symmetries)
+            scores, quality = cpn_scores(model, tsdf, pairs, None if fit is None else fit[:, :model_columns],
+                                         symmetries)
             cpn.append(scores)
             if quality is not None:
                 learned.append(quality)
             scene_pairs.append(pairs)
             volume.append(np.full(len(pairs), len(volume)))
             free.append(fit[:, 0].numpy() if fit is not None else np.zeros(0))
-            if args.clearances:
-                shares = fit if reused else clear_fit(torch.from_numpy(tsdf), grid,
-                                                      torch.from_numpy(pairs.astype(np.float32)))
-                clear.append(shares[:, 3:].numpy())
+            clear.append(fit[:, report_columns].numpy() if args.clearances else np.zeros(0))
             scene_id.append(np.full(len(pairs), s_index))
             anti.append(antipodal_scores(tsdf, pairs, cfg))
             views.append(np.full(len(pairs), int(n)))

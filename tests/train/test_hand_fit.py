@@ -70,6 +70,7 @@ def test_clear_shares_keep_the_three_numbers_and_shrink_with_the_clearance():
 def test_bench_quality_clearance_report_known_answers():
     """bench_quality --clearances: shares with a clear approach, and a logistic gain only from a share that
     tells the collisions apart."""
+    import argparse
     import importlib.util
     from pathlib import Path
 
@@ -92,5 +93,5 @@ def test_bench_quality_clearance_report_known_answers():
     assert min(fitted["with_3_mm"]) > max(fitted["cpn_logit"]) + 0.05
     assert max(abs(a - b) for a, b in zip(fitted["with_4.5_mm"], fitted["cpn_logit"])) < 0.02
     assert min(fitted["with_all"]) > max(fitted["cpn_logit"]) + 0.05
-    with pytest.raises(Exception, match="clearances must lie in"):
+    with pytest.raises(argparse.ArgumentTypeError, match="clearances must lie in"):
         bench._clearances("0.003,0")

@@ -72,9 +72,10 @@ def test_logistic_fit_recovers_known_weights():
     labels = rng.random(200000) < 1 / (1 + np.exp(-(1.5 * x[:, 0] - 0.5 * x[:, 1] - 2.0)))
     w = logistic_fit(x, labels)
     assert np.allclose(w, [1.5, -0.5, -2.0], atol=0.05)
-    # separable data stays finite, and a constant feature gets no weight beside the bias
+    # separable data stays finite, and a constant feature (the bias again) gets no weight: the ridge leaves it
+    # to the unpenalised bias
     w = logistic_fit(np.c_[np.r_[-np.ones(50), np.ones(50)], np.ones(100)], np.r_[np.zeros(50), np.ones(50)])
-    assert np.all(np.isfinite(w)) and w[0] > 5
+    assert np.all(np.isfinite(w)) and w[0] > 5 and abs(w[1]) < 1e-6 and abs(w[2]) < 1e-6
 
 
 def test_cross_fitted_ap_gains_only_from_an_informative_feature():

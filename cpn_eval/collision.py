@@ -27,6 +27,7 @@ import torch
 
 from cpn_data.grid import Grid
 from cpn_data.gripper import LEFT, MAX_WIDTH, PALM, RIGHT, part_collision_points
+from cpn_eval.hand_kernel import MASK, SHIFT, FlatStages, count_codes
 
 # World height of the table top (DESIGN.md section 3); the table continues beyond the grid.
 TABLE_Z = 0.0
@@ -34,9 +35,10 @@ TABLE_Z = 0.0
 _CHUNK_POINTS = 2_000_000
 # Occupancy codes (int32) summed over a stage's points: blocked points count in the high bits, near ones in the
 # middle bits, doubtful ones in the low bits. A stage has at most _MASK points, so no field carries into the next.
-_SHIFT = 10
+_SHIFT, _MASK = SHIFT, MASK
 BLOCKED, NEAR, DOUBTFUL = 1 << (2 * _SHIFT), 1 << _SHIFT, 1
-_MASK = (1 << _SHIFT) - 1
+# The CPU counts go through the fused kernel of cpn_eval.hand_kernel (False: the torch stages, the reference).
+_FUSED = True
 # Points per stage of a staged count (count_hand_points with a limit), then _MASK a stage: a pose over the limit
 # is dropped after the first stage that finds it so, and most blocked poses are found within a few dozen points.
 _STAGES = (8, 8, 16, 32, 64, 128, 256, 512)
@@ -68,6 +70,12 @@ class HandPoints:
 
     def __len__(self) -> int:
         return len(self.palm) + len(self.left) + len(self.right)
+
+    def flat_stages(self) -> FlatStages:
+        """The stages as the fused CPU kernel reads them (:class:`cpn_eval.hand_kernel.FlatStages`), built once."""
+        if getattr(self, "_flat", None) is None:
+            self._flat = FlatStages(self.stages)
+        return self._flat
 
     def to(self, device) -> "HandPoints":
         """A copy on ``device``."""
@@ -320,6 +328,22 @@ def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: to
     t = (T_world_tcp[:, :3, 3] - lookup.origin) / vs  # TCP in voxel-cell units
     shift = ((opening - MAX_WIDTH) / 2.0)[:, None] * R[:, :, 1]  # (M, 3) finger move along the closing axis
     bases = (t, t + shift, t - shift)  # palm, left finger, right finger: where each part's frame sits
+    if R.device.type == "cpu" and _FUSED:  # the same counts, in one fused pass (cpn_eval.hand_kernel)
+        blocked, near, doubtful = count_codes(hand.flat_stages(), R, bases, lookup, limit).unbind(1)
+    else:
+        blocked, near, doubtful = _staged_counts(lookup, hand, R, bases, limit)
+    if lookup.obstacles is not None and len(lookup.obstacles) and len(R):
+        rows = torch.arange(len(R), device=R.device)
+        blocked = blocked + _obstacle_points(lookup.obstacles, hand, T_world_tcp, opening,
+                                             rows if limit is None else rows[blocked <= limit])
+    return HandCounts(blocked, doubtful, near)
+
+
+def _staged_counts(lookup: OccupancyLookup, hand: HandPoints, R: torch.Tensor, bases: tuple,
+                   limit: int | None) -> tuple:
+    """(blocked, near, doubtful) (M,) int64 of :func:`count_hand_points` in torch, stage by stage, each stage
+    over the poses still within the limit (any device). R: (M, 3, 3) rotation over voxel size; bases: the palm,
+    left and right finger frames' origins, (M, 3) each in voxel-cell units."""
     blocked, near, doubtful = (torch.zeros(len(R), dtype=torch.int64, device=R.device) for _ in range(3))
     rows = torch.arange(len(R), device=R.device)
     for stage in hand.stages:
@@ -336,11 +360,7 @@ def count_hand_points(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: to
         blocked[rows] += codes >> (2 * _SHIFT)
         near[rows] += (codes >> _SHIFT) & _MASK
         doubtful[rows] += codes & _MASK
-    if lookup.obstacles is not None and len(lookup.obstacles) and len(R):
-        rows = torch.arange(len(R), device=R.device)
-        blocked = blocked + _obstacle_points(lookup.obstacles, hand, T_world_tcp, opening,
-                                             rows if limit is None else rows[blocked <= limit])
-    return HandCounts(blocked, doubtful, near)
+    return blocked, near, doubtful
 
 
 def count_near_levels(lookup: OccupancyLookup, hand: HandPoints, T_world_tcp: torch.Tensor, opening: torch.Tensor,

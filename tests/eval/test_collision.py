@@ -278,3 +278,53 @@ def test_points_far_outside_read_the_pad_they_clamp_to_on_any_grid_shape():
         z_centre = grid.origin[2] + (idx[:, 2] + 0.5) * grid.voxel_size
         want[~inside] = (z_centre[~inside] < 0) * BLOCKED
         assert lookup.cells(torch.as_tensor(cell)).tolist() == want.tolist()
+
+
+def test_fused_cpu_kernel_gives_the_torch_stages_counts(monkeypatch):
+    """The fused CPU kernel (cpn_eval.hand_kernel) and the torch stages count the same points, with and without
+    a limit, on a lookup with doubtful and near voxels and one with recoded fields (count_near_levels)."""
+    import cpn_eval.collision as collision
+
+    cube, tsdf, doubtful = _cube_beside_doubt()
+    lookup = OccupancyLookup(tsdf, cube.grid, doubtful=doubtful, clearance=0.0045)
+    T, opening = _random_poses(7, 600, [0.03, 0.03, 0.0], [0.17, 0.17, 0.1])
+    hand = HandPoints(0.005)
+    for limit in (None, 0, 5):
+        fused = count_hand_points(lookup, hand, T, opening, limit=limit)
+        monkeypatch.setattr(collision, "_FUSED", False)
+        staged = count_hand_points(lookup, hand, T, opening, limit=limit)
+        monkeypatch.setattr(collision, "_FUSED", True)
+        for got, want in zip(fused, staged):
+            assert torch.equal(got, want), limit
+    assert 60 < int((staged.blocked == 0).sum()) < 540 and int(staged.near.sum()) > 0
+    plain = OccupancyLookup(tsdf, cube.grid, doubtful=doubtful)
+    fused = count_near_levels(plain, hand, T, opening, (0.003, 0.0065, 0.009))
+    monkeypatch.setattr(collision, "_FUSED", False)
+    assert torch.equal(fused, count_near_levels(plain, hand, T, opening, (0.003, 0.0065, 0.009)))
+    assert (fused[:, 2] > fused[:, 0]).any()
+
+
+def test_fused_counts_match_float64_points_away_from_voxel_faces():
+    """Away from voxel faces (3e-5 voxel, several float32 roundings of cell coordinates up to about 70), each
+    pose's counts are those of its points placed in float64."""
+    cube, tsdf, doubtful = _cube_beside_doubt()
+    lookup = OccupancyLookup(tsdf, cube.grid, doubtful=doubtful)
+    T, opening = _random_poses(8, 200, [0.03, 0.03, 0.0], [0.17, 0.17, 0.1])
+    hand = HandPoints(0.015)  # the hand fit's 614 points
+    got = count_hand_points(lookup, hand, T, opening)
+    n = max(GRID.shape) + 2
+    table = lookup._occ.view(n, n, n).numpy()
+    origin, vs = np.asarray(cube.grid.origin, np.float64), cube.grid.voxel_size
+    clean = 0
+    for m in range(len(T)):
+        pts = hand.at_opening(float(opening[m])).astype(np.float64)
+        Tm = T[m].double().numpy()
+        cell = ((pts @ Tm[:3, :3].T + Tm[:3, 3]) - origin) / vs
+        if (np.abs(cell - np.round(cell)) < 3e-5).any():
+            continue  # a point on a voxel face: float32 may floor it either way
+        idx = np.clip(np.floor(cell), -1, n - 2).astype(int) + 1
+        codes = table[idx[:, 0], idx[:, 1], idx[:, 2]]
+        assert int(got.blocked[m]) == int((codes == BLOCKED).sum()), m
+        assert int(got.doubtful[m]) == int((codes == DOUBTFUL).sum()), m
+        clean += 1
+    assert clean > 150 and int((got.blocked > 0).sum()) > 20 and int(got.doubtful.sum()) > 0

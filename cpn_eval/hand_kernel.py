@@ -21,8 +21,6 @@ and against a float64 reference away from voxel faces.
 """
 from __future__ import annotations
 
-import math
-
 import numba
 import numpy as np
 import torch
@@ -38,9 +36,13 @@ def _count(points, seg_part, seg_end, stage_last, R, bases, occ, lo, hi, strides
     segment each; seg_part: (G,) int64 the part of each segment (0 palm, 1 left, 2 right); seg_end: (G,) int64
     cumulative segment ends; stage_last: (G,) bool whether a segment ends its stage; R: (M, 3, 3) float32
     rotation over voxel size; bases: (M, 3, 3) float32 the three parts' frame origins (part, xyz) in voxel-cell
-    units; occ: flat int32 code table padded by one voxel; lo, hi: (3,) int64 clamp bounds (whole voxels, -1
-    the pad); strides: (3,) int64 of the padded table; limit: int64 (< 0: no limit); out: (M, 3) int64 blocked, near,
-    doubtful, filled here."""
+    units; occ: flat int32 code table padded by one voxel; lo, hi: (3,) float32 clamp bounds (whole voxels, -1
+    the pad); strides: (3,) int64 of the padded table (z fastest); limit: int64 (< 0: no limit); out: (M, 3)
+    int64 blocked, near, doubtful, filled here."""
+    lx, ly, lz = np.float32(lo[0]), np.float32(lo[1]), np.float32(lo[2])
+    hx, hy, hz = np.float32(hi[0]), np.float32(hi[1]), np.float32(hi[2])
+    sx, sy = np.int32(strides[0]), np.int32(strides[1])
+    pad = sx + sy + np.int32(1)  # the voxel (0, 0, 0) of the grid in the padded table
     for m in range(R.shape[0]):
         r00, r01, r02 = R[m, 0, 0], R[m, 0, 1], R[m, 0, 2]
         r10, r11, r12 = R[m, 1, 0], R[m, 1, 1], R[m, 1, 2]
@@ -55,13 +57,10 @@ def _count(points, seg_part, seg_end, stage_last, R, bases, occ, lo, hi, strides
             bx, by, bz = bases[m, b, 0], bases[m, b, 1], bases[m, b, 2]
             for i in range(start, seg_end[g]):
                 px, py, pz = points[i, 0], points[i, 1], points[i, 2]
-                ix = math.floor(bx + ((px * r00 + py * r01) + pz * r02))
-                iy = math.floor(by + ((px * r10 + py * r11) + pz * r12))
-                iz = math.floor(bz + ((px * r20 + py * r21) + pz * r22))
-                ix = min(max(ix, lo[0]), hi[0])
-                iy = min(max(iy, lo[1]), hi[1])
-                iz = min(max(iz, lo[2]), hi[2])
-                codes += occ[(ix + 1) * strides[0] + (iy + 1) * strides[1] + (iz + 1)]
+                cx = min(max(np.floor(bx + ((px * r00 + py * r01) + pz * r02)), lx), hx)  # float32 throughout
+                cy = min(max(np.floor(by + ((px * r10 + py * r11) + pz * r12)), ly), hy)
+                cz = min(max(np.floor(bz + ((px * r20 + py * r21) + pz * r22)), lz), hz)
+                codes += occ[np.int32(cx) * sx + np.int32(cy) * sy + np.int32(cz) + pad]
             start = seg_end[g]
             if stage_last[g]:
                 blocked += codes >> (2 * SHIFT)
@@ -107,7 +106,7 @@ def count_codes(flat: FlatStages, R: torch.Tensor, bases: tuple, lookup, limit: 
     out = np.zeros((M, 3), dtype=np.int64)
     if M == 0:
         return torch.from_numpy(out)
-    bounds = [np.broadcast_to(np.asarray(b.cpu() if torch.is_tensor(b) else b, dtype=np.float64), (3,)).astype(np.int64)
+    bounds = [np.broadcast_to(np.asarray(b.cpu() if torch.is_tensor(b) else b, dtype=np.float32), (3,)).copy()
               for b in (lookup._lo, lookup._hi)]  # the clamp range, whole voxels
     strides = lookup._strides.cpu().numpy().astype(np.int64)
     if strides[2] != 1 or float(lookup._offset) != float(strides.sum()):

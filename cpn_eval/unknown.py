@@ -135,13 +135,17 @@ def fill_speckle(tsdf: torch.Tensor, unknown: torch.Tensor, speckle: torch.Tenso
 
 
 def _blocks(x: torch.Tensor) -> torch.Tensor:
-    """(nx, ny, nz) float32 -> sums over BLOCK^3 blocks (the grid padded with zeros to whole blocks)."""
+    """(nx, ny, nz) float32 -> sums over BLOCK^3 blocks (the grid padded with zeros to whole blocks). The
+    callers sum whole numbers, which any order of addition gives exactly."""
     if any(n % BLOCK for n in x.shape):
         padded = x.new_zeros([-(-n // BLOCK) * BLOCK for n in x.shape])
         padded[:x.shape[0], :x.shape[1], :x.shape[2]] = x
         x = padded
-    a, b, c = (n // BLOCK for n in x.shape)
-    return x.reshape(a, BLOCK, b, BLOCK, c, BLOCK).sum(dim=(1, 3, 5))
+    for axis in range(3):  # strided adds along one axis at a time, many times faster than a 6-D reduction
+        n = x.shape[axis]
+        parts = [x.narrow(axis, o, n - o)[(slice(None),) * axis + (slice(None, None, BLOCK),)] for o in range(BLOCK)]
+        x = sum(parts[1:], parts[0])
+    return x
 
 
 def _block_sizes(shape, device) -> torch.Tensor:

@@ -8,6 +8,7 @@ The same code runs on any torch device.
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -21,7 +22,9 @@ def gaussian_smooth(volume, kernel: int = 3, sigma2: float = 0.7):
 
     Accepts a numpy array or a torch tensor and returns the same kind (a tensor
     stays on its device). Borders are replicated. kernel <= 1 returns the input
-    unchanged. On the CPU, scipy's separable filter is about 3x faster than conv3d.
+    unchanged. On the CPU an odd kernel runs in a compiled loop that gives scipy's
+    ``correlate1d`` to the bit (:func:`_correlate_symmetric`); other kernels go to scipy, which is about
+    3x faster than conv3d.
     """
     if kernel <= 1:
         return volume
@@ -39,13 +42,45 @@ def gaussian_smooth(volume, kernel: int = 3, sigma2: float = 0.7):
             pads[2 * (2 - axis)] = pads[2 * (2 - axis) + 1] = pad
             out = F.conv3d(F.pad(out, pads, mode="replicate"), wt.view(shape))
         return out[0, 0]
-    from scipy.ndimage import correlate1d
-
     out = volume.detach().numpy() if isinstance(volume, torch.Tensor) else volume
     out = np.asarray(out, dtype=np.float32)
-    for axis in range(3):
-        out = correlate1d(out, w, axis=axis, mode="nearest")
+    if kernel % 2 and out.ndim == 3 and np.array_equal(w, w[::-1]):
+        for axis in range(3):
+            out = _correlate_symmetric(np.ascontiguousarray(out), w.astype(np.float64), axis)
+    else:
+        from scipy.ndimage import correlate1d
+
+        for axis in range(3):
+            out = correlate1d(out, w, axis=axis, mode="nearest")
     return torch.from_numpy(out) if isinstance(volume, torch.Tensor) else out
+
+
+@numba.njit(cache=True)
+def _correlate_symmetric(x, w, axis):  # pragma: no cover
+    """scipy.ndimage.correlate1d(x, w, axis, mode="nearest") of a (nx, ny, nz) float32 array with odd, symmetric
+    float64 weights w (2r + 1,), to the bit: each output is x[i] * w[r] + sum over j = r .. 1 of
+    (x[i - j] + x[i + j]) * w[r - j] in float64 (scipy's order for symmetric weights), borders replicated,
+    rounded to float32 once. Several times faster than scipy's line buffers."""
+    nx, ny, nz = x.shape
+    r = w.shape[0] // 2
+    n = x.shape[axis]
+    out = np.empty_like(x)
+    for a in range(nx):
+        for b in range(ny):
+            for c in range(nz):
+                i = a if axis == 0 else (b if axis == 1 else c)
+                acc = np.float64(x[a, b, c]) * w[r]
+                for j in range(r, 0, -1):
+                    lo, hi = max(i - j, 0), min(i + j, n - 1)
+                    if axis == 0:
+                        pair = np.float64(x[lo, b, c]) + np.float64(x[hi, b, c])
+                    elif axis == 1:
+                        pair = np.float64(x[a, lo, c]) + np.float64(x[a, hi, c])
+                    else:
+                        pair = np.float64(x[a, b, lo]) + np.float64(x[a, b, hi])
+                    acc += pair * w[r - j]
+                out[a, b, c] = np.float32(acc)
+    return out
 
 
 # Voxels closer to the camera plane than this (m) are never updated (avoids dividing by ~0).

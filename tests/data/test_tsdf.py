@@ -194,3 +194,22 @@ def test_gaussian_smooth_known_answer():
     np.testing.assert_allclose(gaussian_smooth(v, 3, 0.7), ref, atol=1e-6)
     np.testing.assert_allclose(gaussian_smooth(torch.from_numpy(v), 3, 0.7).numpy(), ref, atol=1e-6)
     np.testing.assert_allclose(gaussian_smooth(np.full((5, 5, 5), 0.3, np.float32)), 0.3, atol=1e-6)
+
+
+def test_gaussian_smooth_gives_scipys_filter_to_the_bit():
+    """The compiled filter of odd kernels is scipy's correlate1d, bit for bit (contacts and their normals, and
+    so every grasp, stay as they were), on thin grids and TSDF-like values alike; an even kernel goes to scipy."""
+    from scipy.ndimage import correlate1d
+
+    rng = np.random.default_rng(1)
+    grid = np.clip(rng.normal(0.0, 0.6, (40, 33, 24)), -1, 1).astype(np.float32)
+    for v in (rng.normal(size=(7, 5, 3)).astype(np.float32), rng.normal(size=(1, 4, 9)).astype(np.float32), grid):
+        for kernel, sigma2 in ((3, 0.7), (5, 1.3), (7, 2.0), (4, 0.7)):
+            x = np.arange(kernel, dtype=np.float64) - (kernel - 1) / 2
+            w = np.exp(-x ** 2 / (2 * sigma2))
+            w = (w / w.sum()).astype(np.float32)
+            want = v
+            for axis in range(3):
+                want = correlate1d(want, w, axis=axis, mode="nearest")
+            got = gaussian_smooth(v, kernel, sigma2)
+            assert got.dtype == np.float32 and np.array_equal(got, want), (v.shape, kernel)

@@ -86,8 +86,9 @@ def test_current_labels_checkpoint_matches_default_profile_and_learnt_the_grasp_
 
 
 # the default profile with the clear shares at 3, 4.5 and 6.5 mm, fine-tuned from the default on the joined-part
-# labels, two epochs on half the training scenes, then two on all of them (docs/training_log.md: "Hand clearance"
-# and "Hand clearance, on all the data"): not the default, as the clutter table was not made with it
+# labels, two epochs on half the training scenes, two on all of them, then three on 799 new scenes
+# (docs/training_log.md: "Hand clearance", "Hand clearance, on all the data" and "Hand clearance, new scenes"):
+# not the default, as the clutter table was not made with it
 CLEAR_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("cpn_clear.pt")
 
 
@@ -95,10 +96,11 @@ def test_clear_checkpoint_reads_the_clear_shares_and_learnt():
     model, meta = load_model(CLEAR_CHECKPOINT)
     assert meta["model_config"] == dataclasses.replace(load_config().model, hand_fit_clearances=(0.003, 0.0045, 0.0065))
     assert model.mlp[0].fc.weight.shape[1] == 2 * model.cfg.feature_dim + 3 + 3 + 3
-    # its validation scenes (120 of the 1198 joined-part scenes) gave 0.762 and 0.770 after the two epochs on all of
-    # them; on half of them the default fine-tuned without the shares scored 0.702-0.714 over three epochs
+    # its validation scenes (80 of the 799 new scenes) gave 0.785, 0.782 and 0.789 after the three epochs on them;
+    # the model it was fine-tuned from gave 0.762 and 0.770 on its own (120 of the 1198 joined-part scenes), and on
+    # half of those the default fine-tuned without the shares scored 0.702-0.714 over three epochs
     # (docs/training_log.md: "Touching parts, three epochs")
-    assert meta["metrics"]["val_ap"] > 0.765 and meta["metrics"]["val_balanced_ap"] > 0.975
+    assert meta["metrics"]["val_ap"] > 0.78 and meta["metrics"]["val_balanced_ap"] > 0.975
     # the weights of the clear shares were learnt (they start at zero)
     assert model.mlp[0].fc.weight[:, -3:].abs().max() > 0.05
 

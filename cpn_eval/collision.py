@@ -133,6 +133,19 @@ def _stages(palm: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> list
     return out
 
 
+class CodeTable(NamedTuple):
+    """What :meth:`OccupancyLookup.cells` reads: a point in voxel-cell units is floored, clamped to
+    [lo, hi] per axis, and its code is ``codes[c @ strides + strides.sum()]`` (the pad adds 1 on each axis).
+
+    codes: (K,) int32 flat padded table, z fastest (strides[2] == 1); lo, hi: (3,) float32 whole voxels;
+    strides: (3,) int64.
+    """
+    codes: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    strides: np.ndarray
+
+
 class OccupancyLookup:
     """Nearest-voxel occupancy of a TSDF: blocked = TSDF < 0 (less speckle), or below the table top.
 
@@ -219,6 +232,12 @@ class OccupancyLookup:
         c = torch.floor(cell).clamp_(min=self._lo, max=self._hi)
         flat = torch.matmul(c, self._strides).add_(self._offset).to(torch.int64)  # padded flat index
         return self._occ.index_select(0, flat.reshape(-1)).view(flat.shape)
+
+    def table(self) -> "CodeTable":
+        """The padded code table and its clamp as numpy arrays, for loops that read it without torch."""
+        lo, hi = (np.broadcast_to(np.asarray(b.cpu() if torch.is_tensor(b) else b, dtype=np.float32), (3,)).copy()
+                  for b in (self._lo, self._hi))
+        return CodeTable(self._occ.cpu().numpy(), lo, hi, self._strides.cpu().numpy().astype(np.int64))
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
         """points: (..., 3) world, metres -> (...) bool blocked (obstacles not included)."""

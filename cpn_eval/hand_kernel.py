@@ -106,13 +106,11 @@ def count_codes(flat: FlatStages, R: torch.Tensor, bases: tuple, lookup, limit: 
     out = np.zeros((M, 3), dtype=np.int64)
     if M == 0:
         return torch.from_numpy(out)
-    bounds = [np.broadcast_to(np.asarray(b.cpu() if torch.is_tensor(b) else b, dtype=np.float32), (3,)).copy()
-              for b in (lookup._lo, lookup._hi)]  # the clamp range, whole voxels
-    strides = lookup._strides.cpu().numpy().astype(np.int64)
-    if strides[2] != 1 or float(lookup._offset) != float(strides.sum()):
-        raise ValueError("the kernel reads a table padded by one voxel, z fastest")
+    table = lookup.table()
+    if table.strides[2] != 1:
+        raise ValueError("the kernel reads a table with z fastest")
     _count(flat.points, flat.seg_part, flat.seg_end, flat.stage_last,
            np.ascontiguousarray(R.numpy(), dtype=np.float32),
-           np.ascontiguousarray(torch.stack(bases, dim=1).numpy(), dtype=np.float32), lookup._occ.numpy(),
-           bounds[0], bounds[1], strides, -1 if limit is None else int(limit), out)
+           np.ascontiguousarray(torch.stack(bases, dim=1).numpy(), dtype=np.float32), table.codes,
+           table.lo, table.hi, table.strides, -1 if limit is None else int(limit), out)
     return torch.from_numpy(out)

@@ -307,8 +307,6 @@ class DetectConfig:
     #   antipodal quality to this power (0: the network alone; README, "Normal-quality ranking")
     quality_source: str = "tsdf"  # that quality: "tsdf", from the input TSDF's normals; "network", the model's
     #   quality head (model.quality_head), learned from noise-free geometry
-    score_floor: float = 0.0  # the network's score s enters that product as (s + floor) / (1 + floor): where it
-    #   scores every pair near 0, the quality orders them (0: off; README, "Normal-quality ranking")
     approaches: int = 32  # approach vectors per pair, spread over the arc not coming from below the table
     max_approach_z: float = 0.0  # approach vectors' z component at most this (0: none pointing up)
     table_clearance: float = 0.002  # grasp depth: the TCP moves back until the hand's lowest point is this far
@@ -334,7 +332,7 @@ class DetectConfig:
                   "collision_spacing", "pose_fraction", "nms_angle", "max_grasps", "doubt_distance")
         _nonnegative(self, "detect", "ray_min", "thin_height", "thin_ray_min", "min_pairs", "max_checked_pairs",
                      "max_occupied", "min_poses", "nms_radius", "low_height", "table_clearance", "pad_margin",
-                     "speckle_radius", "clearance", "quality_penalty", "quality_weight", "score_floor")
+                     "speckle_radius", "clearance", "quality_penalty", "quality_weight")
         if self.quality_source not in ("tsdf", "network"):
             raise ConfigError(f"detect.quality_source must be 'tsdf' or 'network', got {self.quality_source!r}")
         if self.speckle_radius > 1:  # cpn_eval.unknown packs two counts of a neighbourhood into one float32
@@ -406,7 +404,6 @@ class EvalConfig:
     max_speed: float = 0.3  # TCP speed limit (m/s)
     max_angular_speed: float = 1.5  # TCP angular speed limit (rad/s)
     search_radius: float = 0.12  # before a first grasp the TCP circles home at this radius (m), once
-    commit_score: float = 0.0  # grasps scored under this keep the circle going until it is complete (0: off, the paper)
     min_height: float = 0.25  # below this TCP height (m) the target becomes the pre-grasp pose
     tolerance: float = 0.002  # a target pose is reached within this distance (m) ...
     angle_tolerance: float = 2.0  # ... and this angle (deg)
@@ -432,7 +429,7 @@ class EvalConfig:
                   "max_angular_speed", "search_radius", "min_height", "tolerance", "angle_tolerance", "move_timeout",
                   "attempt_timeout", "reach_candidates")
         _nonnegative(self, "eval", "png_attempts", "nullspace_gain", "pregrasp_distance", "success_opening", "hand_polar",
-                     "camera_min_depth", "joint_margin", "reach_clearance", "commit_score")
+                     "camera_min_depth", "joint_margin", "reach_clearance")
         if self.max_width > 0.08 + 1e-9:
             raise ConfigError(f"eval.max_width must be at most the Panda's 0.08 m, got {self.max_width!r}")
         for key in ("pile_scale", "packed_scale"):

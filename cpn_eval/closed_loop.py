@@ -6,11 +6,7 @@ empty TSDF. Every control period the arm follows Eq. 1
 ``eval.render_rate`` and the detector re-plans at ``eval.plan_rate`` on the
 latest TSDF. Until a first grasp is found the TCP circles the home pose
 (``eval.search_radius``) so the camera sees the scene from several sides; a
-full circle without any grasp ends the attempt (``no_grasp``). A grasp scored
-under ``eval.commit_score`` does not end the search: the circle goes on while
-the plans find nothing better, and after the full circle the best grasp of the
-latest plan is followed however it scores (0, the default: the first grasp
-found is followed, as in the paper). While the TCP
+full circle without any grasp ends the attempt (``no_grasp``). While the TCP
 is above ``eval.min_height`` the position target
 is the pre-grasp of the latest best grasp and the orientation target keeps
 the camera's optical axis on the centre of the workspace floor (so every
@@ -66,8 +62,8 @@ class _Loop:
         self.K, self.T_tcp_cam = wrist_camera(self.e)
         self.centre = clutter_scene.grid_centre(self.cfg)
         self.home = home_pose(self.cfg)
-        self.best, self.result, self.planning, self.following, self.followed_at = None, None, True, False, None
-        self.frames = self.plans = self.empty_plans = self.unreachable = self.weak_plans = 0
+        self.best, self.result, self.planning = None, None, True
+        self.frames = self.plans = self.empty_plans = self.unreachable = 0
         self.next_render = self.next_plan = 0.0
         self.ms = {"observe": 0.0, "detect": 0.0, "reach": 0.0}
 
@@ -101,31 +97,17 @@ class _Loop:
         self.unreachable += len(unreachable)
         if index is not None:
             self.best = taken
-            self.weak_plans += int(taken.score < self.e.commit_score)
         else:
             self.empty_plans += 1
 
     def timing(self, **extra) -> dict:
-        return dict(self.ms, frames=self.frames, plans=self.plans, unreachable=self.unreachable,
-                    weak_plans=self.weak_plans, followed_at=self.followed_at, **extra)
-
-    def searched(self, clock: float) -> bool:
-        """Whether the TCP has been once round the search circle (out to it, then 2 pi r, at the speed limit)."""
-        return clock * self.e.max_speed > self.e.search_radius * (1.0 + 2.0 * np.pi)
-
-    def searching(self, clock: float) -> bool:
-        """Whether the TCP still circles home: no grasp yet, or only one under ``eval.commit_score``
-        before the circle is complete. Once it has left the circle for a grasp it does not come back."""
-        if not self.following and self.best is not None:
-            self.following = self.best.score >= self.e.commit_score or self.searched(clock)
-            self.followed_at = round(clock, 2) if self.following else None
-        return not self.following
+        return dict(self.ms, frames=self.frames, plans=self.plans, unreachable=self.unreachable, **extra)
 
     def observe_target(self, clock: float) -> np.ndarray:
-        """Position: the best pre-grasp (while :meth:`searching`, a circle of radius ``eval.search_radius``
+        """Position: the best pre-grasp (before any grasp, a circle of radius ``eval.search_radius``
         around home, at the speed limit); orientation: the camera on the workspace floor centre."""
         T_tcp = self.arm.tcp_pose()
-        if self.searching(clock):
+        if self.best is None:
             r = min(self.e.search_radius, self.e.max_speed * clock)  # out to the circle, then around it
             phi = max(0.0, clock * self.e.max_speed - self.e.search_radius) / max(self.e.search_radius, 1e-9)
             p = self.home[:3, 3] + r * np.array([-np.cos(phi), np.sin(phi), 0.0])
@@ -143,11 +125,12 @@ def closed_loop_attempt(job, world, arm, detector, rng) -> tuple:
     motion = ArmMotion(world, arm, job.cfg, loop.on_period)
     loop.on_period(motion)  # the first frame, at the home pose
     while True:
-        if loop.best is None and loop.searched(motion.clock) and loop.empty_plans >= NO_GRASP_AFTER:
+        searched = motion.clock * e.max_speed > e.search_radius * (1.0 + 2.0 * np.pi)  # one full circle
+        if loop.best is None and searched and loop.empty_plans >= NO_GRASP_AFTER:
             return None, Outcome(False, "no_grasp"), loop.result, loop.timing()
         if motion.clock > e.attempt_timeout:
             return loop.best, Outcome(False, "timeout"), loop.result, loop.timing()
-        if not loop.searching(motion.clock) and arm.tcp_pose()[2, 3] < e.min_height:
+        if loop.best is not None and arm.tcp_pose()[2, 3] < e.min_height:
             break
         target = loop.observe_target(motion.clock)
         reason = motion.period_step(target) or motion.contact_reason(objects_allowed=False)
@@ -155,7 +138,7 @@ def closed_loop_attempt(job, world, arm, detector, rng) -> tuple:
             detail = motion.failure_detail(reason)
             detail = f"observe: {detail}" if detail else detail
             return loop.best, Outcome(False, reason, detail=detail), loop.result, loop.timing()
-        if not loop.searching(motion.clock) and np.linalg.norm(target[:3, 3] - arm.tcp_pose()[:3, 3]) < 0.01:
+        if loop.best is not None and np.linalg.norm(target[:3, 3] - arm.tcp_pose()[:3, 3]) < 0.01:
             break  # at the pre-grasp position while still above min_height (a tall object)
     loop.planning = False
     motion.on_period = None  # committed: no more frames or plans

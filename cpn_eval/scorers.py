@@ -113,7 +113,6 @@ class CpnScorer:
         cfg = cfg if cfg is not None else load_config(None)
         self.symmetries = cfg.detect.symmetries
         self.quality_weight = cfg.detect.quality_weight
-        self.score_floor = cfg.detect.score_floor
         self.learned_quality = cfg.detect.quality_source == "network" and self.quality_weight > 0
         if self.learned_quality and not self.model.cfg.quality_head:
             raise InputError(f"{path}: detect.quality_source = 'network' needs a model with a quality head "
@@ -156,17 +155,11 @@ class CpnScorer:
             if self.learned_quality:
                 scores, quality = symmetric_scores(self.model, x, pairs, fit, self.symmetries, self._format,
                                                    quality=True)
-                return (self._floored(scores) * quality.pow(self.quality_weight)).to(tsdf.device)
+                return (scores * quality.pow(self.quality_weight)).to(tsdf.device)
             scores = symmetric_scores(self.model, x, pairs, fit, self.symmetries, self._format).to(tsdf.device)
             if self.quality_weight > 0:
-                quality = antipodal_quality(contacts).to(scores.device)
-                scores = self._floored(scores) * quality.pow(self.quality_weight)
+                scores = scores * antipodal_quality(contacts).to(scores.device).pow(self.quality_weight)
             return scores
-
-    def _floored(self, scores: torch.Tensor) -> torch.Tensor:
-        """(s + detect.score_floor) / (1 + detect.score_floor): still in [0, 1], the same order, and where the
-        network scores every pair near 0 the quality it is multiplied by decides."""
-        return (scores + self.score_floor) / (1.0 + self.score_floor) if self.score_floor > 0 else scores
 
 
 def make_scorer(name: str, checkpoint=None, device="cpu", seed: int = 0, cfg=None) -> Scorer:

@@ -158,23 +158,3 @@ def test_arm_open_loop_grasps_and_lifts_the_cube(cube_set, tmp_path):
     assert outcome.reason == "success" and outcome.held == cube.name
     assert np.allclose(grasp.position, result.grasps[timing["unreachable"]].position)  # the first the look ahead passed
     assert not world.bodies
-
-
-def test_a_weak_grasp_keeps_the_arm_circling_until_the_circle_is_complete(cube_set, tmp_path):
-    """``eval.commit_score`` above every score: the TCP goes once round the search circle before it
-    follows the best grasp of the latest plan, and still lifts the cube; without it, it leaves sooner."""
-    times = {}
-    for commit in (0.0, 1.5):
-        cfg = override(_cfg("arm"), **{"eval.commit_score": commit})
-        world, cube = _world(cfg, cube_set, tmp_path)
-        job = dataclasses.replace(_job(cfg, cube_set, tmp_path), noise=False)
-        arm, home = clutter.add_arm(world, cfg)
-        grasp, outcome, result, timing = closed_loop_attempt(job, world, arm, clutter.detector_for(job, 0),
-                                                             np.random.default_rng(0))
-        assert outcome.reason == "success" and outcome.held == cube.name
-        times[commit] = timing
-    e = cfg.eval
-    circle = e.search_radius * (1.0 + 2.0 * np.pi) / e.max_speed  # s: out to the circle and once round it
-    assert times[0.0]["weak_plans"] == 0 and times[0.0]["followed_at"] < 0.25 * circle
-    assert times[1.5]["weak_plans"] == times[1.5]["plans"] >= 3 and times[1.5]["followed_at"] > circle
-    assert times[1.5]["frames"] > times[0.0]["frames"] + 10  # the circle's views

@@ -101,12 +101,6 @@ def test_cpn_scorer_multiplies_the_network_by_the_normals_quality(tmp_path):
     np.testing.assert_allclose(CpnScorer(tmp_path / "c.pt", cfg=squared).score(tsdf, c).numpy(),
                                network * quality**2, atol=1e-6)
     assert cfg.detect.quality_weight == 1.0 and load_config(shipped("configs/paper.toml")).detect.quality_weight == 0.0
-    # detect.score_floor f: the network's score enters as (s + f) / (1 + f), so two pairs the network scores alike
-    # keep their quality's order; with f = 0 (the default) the product above
-    floored = dataclasses.replace(cfg, detect=dataclasses.replace(cfg.detect, score_floor=0.25))
-    np.testing.assert_allclose(CpnScorer(tmp_path / "c.pt", cfg=floored).score(tsdf, c).numpy(),
-                               (network + 0.25) / 1.25 * quality, atol=1e-6)
-    assert cfg.detect.score_floor == 0.0
     # the baselines are left as they are
     np.testing.assert_allclose(AntipodalScorer().score(c.tsdf, c).numpy(), quality, atol=1e-6)
 

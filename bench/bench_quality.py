@@ -10,8 +10,9 @@ on all pairs, at the data's own class balance, and on a balanced resample.
 
 Usage: python bench/bench_quality.py --data OUT [--data OUT2 ...] --checkpoint RUN/checkpoints/best.pt
        [--split val|all] [--hand-fit A] [--symmetries K] [--clearances C1,C2,...] [--markdown]
-Prints one JSON object: all pairs, and per view count (tsdf/<n>) and per object
-count, and ``by_negative_kind``: which negatives the scorers mistake for
+Prints one JSON object: all pairs, and per view count (tsdf/<n>), per object
+count and per height of the pair's midpoint over the table (``by_height``, in
+mm: low objects, where the arm's last-object slips are), and ``by_negative_kind``: which negatives the scorers mistake for
 positives. That needs the kind of each negative, which a scene file records
 only as counts for the labels of all its views (``label_stats``: collisions,
 then pairs labelled 0 on their object, then mismatched, then hard mismatched), so it covers the
@@ -77,6 +78,7 @@ from cpn_train.symmetry import COUNTS, symmetric_scores  # noqa: E402
 
 CHUNK = 4096  # pairs per network call
 TOP = 40  # best-ranked pairs per volume in the ranking report (detect.max_top_pairs)
+HEIGHTS = (0.0, 0.015, 0.03, 0.06)  # m: lower edges of the by_height groups (the table top is z = 0)
 
 
 def antipodal_scores(tsdf: np.ndarray, pairs: np.ndarray, cfg) -> np.ndarray:
@@ -189,12 +191,25 @@ def clearance_report(clearances, cpn: np.ndarray, labels: np.ndarray, kinds: np.
     return out
 
 
+def height_groups(z: np.ndarray) -> np.ndarray:
+    """(N,) world heights (m) of pairs' midpoints -> (N,) int64 index of their ``HEIGHTS`` group (-1: below
+    the table top)."""
+    return np.searchsorted(HEIGHTS, z, side="right") - 1
+
+
+def _height_name(i: int) -> str:
+    """The by_height key of group i: "15-30" (mm), the last one "60+"."""
+    lo = f"{1000 * HEIGHTS[i]:.0f}"
+    return f"{lo}-{1000 * HEIGHTS[i + 1]:.0f}" if i + 1 < len(HEIGHTS) else f"{lo}+"
+
+
 def markdown(result: dict) -> str:
-    """The AP table: one row per group (all, per view count, per object count)."""
+    """The AP table: one row per group (all, per view count, per object count, per height)."""
     rows = ["| volumes | pairs | positives | CPN AP (natural) | antipodal AP (natural) | CPN accuracy (natural) "
             "| CPN AP (balanced) | antipodal AP (balanced) |", "|---|---|---|---|---|---|---|---|"]
     groups = [("all", result["all"])] + [(f"{n} views", r) for n, r in result["by_views"].items()] + \
-        [(f"{k} objects", r) for k, r in result["by_objects"].items()]
+        [(f"{k} objects", r) for k, r in result["by_objects"].items()] + \
+        [(f"{h} mm high", r) for h, r in result.get("by_height", {}).items()]
     for name, r in groups:
         rows.append(f"| {name} | {r['pairs']} | {100 * r['positive_share']:.1f} % | {r['natural']['cpn']['ap']:.3f} "
                     f"| {r['natural']['antipodal']['ap']:.3f} | {r['natural']['cpn']['accuracy']:.3f} "
@@ -238,7 +253,7 @@ def main() -> None:
     scenes = split_scenes(files, cfg.train.val_fraction)[1] if args.split == "val" else files
     scenes = scenes[:args.max_scenes] if args.max_scenes else scenes
     cpn, anti, labels, views, objects, kinds, free, learned, clean, volume = [], [], [], [], [], [], [], [], [], []
-    clear, scene_id = [], []
+    clear, scene_id, heights = [], [], []
     for s_index, path in enumerate(scenes):
         num_objects = len(scene_object_names(path))
         label_stats = scene_stats(path).get("label_stats", {})
@@ -264,12 +279,14 @@ def main() -> None:
             scene_id.append(np.full(len(pairs), s_index))
             anti.append(antipodal_scores(tsdf, pairs, cfg))
             views.append(np.full(len(pairs), int(n)))
+            heights.append(grid.voxel_to_world(pairs.mean(axis=1))[:, 2])
             objects.append(np.full(len(pairs), num_objects))
         clean.append(clean_pair_quality(read_clean_tsdf(path), np.concatenate(scene_pairs), cfg.tsdf.smooth_kernel,
                                         cfg.tsdf.smooth_sigma2))
     each = np.concatenate(cpn, axis=1)  # (symmetries, pairs)
     cpn, anti, labels = each.mean(0), np.concatenate(anti), np.concatenate(labels)
     views, objects, kinds = np.concatenate(views), np.concatenate(objects), np.concatenate(kinds)
+    height_group = height_groups(np.concatenate(heights))
     free = np.concatenate(free) if hand_fit is not None else None  # (pairs,) share of free approaches
     anti_threshold = 1 - math.atan(cfg.labels.friction) / (math.pi / 2)
     rankings = {"cpn": cpn, "antipodal": anti, "cpn_times_antipodal": cpn * anti}
@@ -286,6 +303,8 @@ def main() -> None:
               "all": group(np.ones(len(labels), bool)),
               "by_views": {int(n): group(views == n) for n in np.unique(views)},
               "by_objects": {int(k): group(objects == k) for k in np.unique(objects)},
+              "by_height": {_height_name(i): group(height_group == i) for i in range(len(HEIGHTS))
+                            if (height_group == i).any()},
               "by_negative_kind": kind_report(cpn[kinds >= 0], anti[kinds >= 0], kinds[kinds >= 0],
                                               None if free is None else free[kinds >= 0] > 0),
               "ranking": ranking_report(rankings, np.concatenate(clean), labels, np.concatenate(volume))}

@@ -148,3 +148,17 @@ def test_bench_quality_ranking_report_known_answers():
     assert out["same"]["top2_clean_quality"] == pytest.approx(0.75)
     assert out["reverse"]["top2_clean_quality"] == pytest.approx(0.35)
     assert out["same"]["top2_positive_share"] == 1.0 and out["reverse"]["top2_positive_share"] == 0.5
+
+
+def test_bench_quality_height_groups_known_answers():
+    """bench_quality's by_height: the pair midpoint's height over the table, in groups from HEIGHTS."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "bench_quality", Path(__file__).resolve().parents[2] / "bench" / "bench_quality.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    z = np.array([-0.001, 0.0, 0.0149, 0.015, 0.0299, 0.03, 0.2])
+    assert bench.height_groups(z).tolist() == [-1, 0, 0, 1, 1, 2, 3]
+    assert [bench._height_name(i) for i in range(4)] == ["0-15", "15-30", "30-60", "60+"]

@@ -11,6 +11,7 @@ is split over the processes and gathered, and only rank 0 writes files.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import hashlib
 import json
 import math
@@ -379,6 +380,8 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
                     dist.all_reduce(flag)
                     diverged = bool(flag.item())
                 if diverged:  # stop before the weights take it: the checkpoints keep the last epoch
+                    if dist.is_initialized():  # every rank is here (the flag is shared): the last collective
+                        dist.barrier()  # is a barrier, as in a finished run, not the flag's all-reduce
                     raise CpnError(f"training diverged: a loss that is not finite (NaN or inf) in epoch {epoch + 1}; "
                                    f"{run} keeps the checkpoints of the epochs before it (try a lower train.lr)")
                 optimizer.zero_grad(set_to_none=True)
@@ -434,4 +437,8 @@ def train(cfg: Config, data: Path | list[Path], run: Path, resume: bool = False,
         raise _loader_error(exc) from None
     finally:
         if own_group:
+            # the wrapper holds the group: with it gone the group's gloo threads end here, not while the
+            # interpreter exits (where one still releasing a tensor of the last collective aborts the process)
+            net = loss = logits = flag = None  # noqa: F841
+            gc.collect()
             dist.destroy_process_group()

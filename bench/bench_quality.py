@@ -12,7 +12,8 @@ Usage: python bench/bench_quality.py --data OUT [--data OUT2 ...] --checkpoint R
        [--split val|all] [--hand-fit A] [--symmetries K] [--clearances C1,C2,...] [--markdown]
 Prints one JSON object: all pairs, and per view count (tsdf/<n>), per object
 count and per height of the pair's midpoint over the table (``by_height``, in
-mm: low objects, where the arm's last-object slips are), and ``by_negative_kind``: which negatives the scorers mistake for
+mm: low objects, where the arm's last-object slips are; with the share of
+each kind among its negatives), and ``by_negative_kind``: which negatives the scorers mistake for
 positives. That needs the kind of each negative, which a scene file records
 only as counts for the labels of all its views (``label_stats``: collisions,
 then pairs labelled 0 on their object, then mismatched, then hard mismatched), so it covers the
@@ -197,6 +198,16 @@ def height_groups(z: np.ndarray) -> np.ndarray:
     return np.searchsorted(HEIGHTS, z, side="right") - 1
 
 
+def kind_shares(kinds: np.ndarray) -> dict:
+    """{"negative_kinds": share of each of NEGATIVE_KINDS among the negatives whose kind is known} (``kinds`` as
+    in :func:`kind_report`, -1 where unknown), or {} when none is known."""
+    known = kinds[kinds > 0]
+    if not len(known):
+        return {}
+    return {"negative_kinds": {name: round(float((known == i).mean()), 4)
+                               for i, name in enumerate(NEGATIVE_KINDS, start=1)}}
+
+
 def _height_name(i: int) -> str:
     """The by_height key of group i: "15-30" (mm), the last one "60+"."""
     lo = f"{1000 * HEIGHTS[i]:.0f}"
@@ -303,8 +314,8 @@ def main() -> None:
               "all": group(np.ones(len(labels), bool)),
               "by_views": {int(n): group(views == n) for n in np.unique(views)},
               "by_objects": {int(k): group(objects == k) for k in np.unique(objects)},
-              "by_height": {_height_name(i): group(height_group == i) for i in range(len(HEIGHTS))
-                            if (height_group == i).any()},
+              "by_height": {_height_name(i): group(height_group == i) | kind_shares(kinds[height_group == i])
+                            for i in range(len(HEIGHTS)) if (height_group == i).any()},
               "by_negative_kind": kind_report(cpn[kinds >= 0], anti[kinds >= 0], kinds[kinds >= 0],
                                               None if free is None else free[kinds >= 0] > 0),
               "ranking": ranking_report(rankings, np.concatenate(clean), labels, np.concatenate(volume))}

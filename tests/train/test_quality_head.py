@@ -162,3 +162,7 @@ def test_bench_quality_height_groups_known_answers():
     z = np.array([-0.001, 0.0, 0.0149, 0.015, 0.0299, 0.03, 0.2])
     assert bench.height_groups(z).tolist() == [-1, 0, 0, 1, 1, 2, 3]
     assert [bench._height_name(i) for i in range(4)] == ["0-15", "15-30", "30-60", "60+"]
+    kinds = np.array([0, 1, 1, 2, 4, -1, -1])  # a positive, two collisions, a label 0, a hard one, two unknown
+    assert bench.kind_shares(kinds) == {"negative_kinds": {"collision": 0.5, "label": 0.25, "mismatched": 0.0,
+                                                           "hard": 0.25}}
+    assert bench.kind_shares(np.array([0, -1])) == {}

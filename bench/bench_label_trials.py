@@ -10,7 +10,10 @@ on their object. Each is put in one of three kinds by the hand check:
   with or without ``scene.depth_rule``);
 - ``pulled``: free only with the hand moved back from the table by the
   detector's grasp depth (a positive only with the rule);
-- ``colliding``: no approach is free either way (a collision negative).
+- ``colliding``: no approach is free either way (a collision negative);
+- ``rejected``: pairs labelled 0 on their object (the friction cone or the
+  torque test turned them down, an approach being free on the object) whose
+  hand is free in the scene with the rule: what the object labels leave out.
 
 Up to ``--per-kind`` pairs of each kind per scene are grasped with the floating
 Panda hand of ``eval-clutter --robot hand`` (:func:`cpn_eval.grasping.execute_hand`),
@@ -20,17 +23,23 @@ grasp depth of the rule. A success is what that protocol counts as one: the
 hand stops at its first contact, closes, and lifts an object. Prints one JSON
 object: per kind, trials, successes, the success rate and the failure reasons;
 and the ``free`` trials by the pair's torque ratio (:func:`cpn_data.antipodal.torque_ratios`,
-the centre of mass's distance from the contact line over the width) and by width.
+the centre of mass's distance from the contact line over the width) and by width;
+and the ``free`` and ``rejected`` trials by the height of the pair's midpoint
+over the table (``by_height``; low objects), the rejected ones also by why
+their object turned them down (``rejected_by_test``: ``cone``, the labels'
+antipodal quality under the friction cone's, else ``torque``).
 Scenes made from labels with ``labels.torque_ratio = 0`` show what the torque
 test takes out; ``--config configs/stress.toml`` grasps under the harder physics.
 
 Usage: python bench/bench_label_trials.py --data OUT [--data OUT2 ...] --labels LABELS_DIR
-       [--scenes N] [--per-kind K] [--kinds free,pulled,colliding] [--seed S] [--config TOML]
+       [--scenes N] [--per-kind K] [--kinds free,pulled,colliding,rejected] [--by-height] [--seed S]
+       [--config TOML]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections import Counter
 from pathlib import Path
@@ -54,9 +63,10 @@ from cpn_eval.detector import Grasp  # noqa: E402
 from cpn_eval.grasping import execute_hand  # noqa: E402
 from cpn_train.dataset import scene_files  # noqa: E402
 
-KINDS = ("free", "pulled", "colliding")
+KINDS = ("free", "pulled", "colliding", "rejected")
 TORQUE_BINS = (0.0, 1.0, 2.0, 3.0, 5.0, np.inf)  # torque ratio bins of the free trials
 WIDTH_BINS = (0.0, 0.01, 0.02, 0.03, 0.05, gripper.MAX_WIDTH)  # m
+HEIGHT_BINS = (0.0, 0.015, 0.03, 0.06, np.inf)  # m: the pair's midpoint over the table top (z = 0)
 
 
 def binned(values, successes, edges) -> list[dict]:
@@ -72,26 +82,29 @@ def binned(values, successes, edges) -> list[dict]:
 
 
 def pair_kinds(cfg, sc, objects, grid, tray):
-    """Visible pairs labelled 1 on their object: world pairs (dict of (M, 3) p1, p2, e1, e2 and (M,) owner, the
-    object index), kind (M,) index into KINDS, the approach bits free with the rule (M, K), those clear of the
-    table (M, K) and the rule's depths (M, K) m."""
+    """Visible pairs with an approach free on their object: world pairs (dict of (M, 3) p1, p2, e1, e2 and (M,)
+    owner, the object index, and quality, the labels' antipodal quality), kind (M,) index into KINDS (-1: labelled
+    0 and no approach free in the scene), the approach bits free with the rule (M, K), those clear of the table
+    (M, K) and the rule's depths (M, K) m."""
     cat, owner = scene_pairs(objects)
+    quality = np.concatenate([np.asarray(o.labels.quality, dtype=np.float64) for o in objects])
     visible = (surface_mask(sc.tsdf_clean, grid, cat["p1"], cfg.scene.surface_threshold)
                & surface_mask(sc.tsdf_clean, grid, cat["p2"], cfg.scene.surface_threshold))
-    idx = np.flatnonzero(visible & cat["label"] & cat["free"].any(axis=1))
+    idx = np.flatnonzero(visible & cat["free"].any(axis=1))
     K = cat["free"].shape[1]
     rule = PullBack.from_config(cfg)
     margin = cfg.gripper.width_margin
     at_line = scene_free(objects, cat, owner, idx, tray, cfg.scene, margin, K, None)
     pulled = scene_free(objects, cat, owner, idx, tray, cfg.scene, margin, K, rule)
     kind = np.where(at_line.any(axis=1), 0, np.where(pulled.any(axis=1), 1, 2))
+    kind = np.where(cat["label"][idx], kind, np.where(pulled.any(axis=1), KINDS.index("rejected"), -1))
     p1, p2 = cat["p1"][idx], cat["p2"][idx]
     e1, e2 = cat["e1"][idx], cat["e2"][idx]
     openings = np.minimum(np.linalg.norm(p2 - p1, axis=1) + margin, gripper.MAX_WIDTH)
     centres, g = 0.5 * (p1 + p2), normalize(p2 - p1)
     depth = rule.depths(centres, g, e1, e2, openings, K)
     clear = ~table_collisions(centres, g, e1, e2, openings, K, depth=depth) & (approach_z(e1, e2, K) <= APPROACH_MAX_Z)
-    return dict(p1=p1, p2=p2, e1=e1, e2=e2, owner=owner[idx]), kind, pulled, clear, depth
+    return dict(p1=p1, p2=p2, e1=e1, e2=e2, owner=owner[idx], quality=quality[idx]), kind, pulled, clear, depth
 
 
 def grasp_of(pairs, m, angles, depth) -> Grasp | None:
@@ -131,6 +144,8 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=8, help="scenes used, spread evenly over the files")
     ap.add_argument("--per-kind", type=int, default=8, help="pairs of each kind grasped per scene")
     ap.add_argument("--kinds", default=",".join(KINDS), help="the kinds grasped, comma-separated")
+    ap.add_argument("--by-height", action="store_true",
+                    help="--per-kind pairs of each kind from each height group (by_height) instead of from all")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     kinds = args.kinds.split(",")
@@ -144,6 +159,9 @@ def main() -> None:
     reasons = {k: Counter() for k in KINDS}
     counts = {k: 0 for k in KINDS}
     free_trials = []  # (torque ratio, width, success) of each free trial
+    heights = {"free": [], "rejected": []}  # (midpoint z, success) of each trial of these kinds
+    by_test = {"cone": Counter(), "torque": Counter()}  # the rejected trials' outcomes by the test that failed
+    cone = 1 - math.atan(cfg.labels.friction) / (math.pi / 2)  # the labels' friction-cone quality
     for path in files:
         sc = read_scene(path)
         grid = Grid(tuple(sc.origin), sc.shape, sc.voxel_size)
@@ -159,11 +177,20 @@ def main() -> None:
             counts[name] += len(rows)
             if name not in kinds:
                 continue
-            for m in rng.choice(rows, size=min(args.per_kind, len(rows)), replace=False):
+            groups = [rows]
+            if args.by_height:  # as many of each height group (HEIGHT_BINS) as --per-kind asks
+                z = 0.5 * (pairs["p1"][rows, 2] + pairs["p2"][rows, 2])
+                groups = [rows[(z >= lo) & (z < hi)] for lo, hi in zip(HEIGHT_BINS[:-1], HEIGHT_BINS[1:])]
+            picked = [rng.choice(g, size=min(args.per_kind, len(g)), replace=False) for g in groups]
+            for m in np.concatenate(picked).astype(int):
                 grasp = grasp_of(pairs, m, pulled[m] if name != "colliding" else clear[m], depth)
                 reason = ("no approach clears the table" if grasp is None else
                           trial(cfg, shapes, [o.T_world_obj for o in objects], tray, grasp))
                 reasons[name][reason] += 1
+                if name in heights and grasp is not None:
+                    heights[name].append((float(0.5 * (pairs["p1"][m, 2] + pairs["p2"][m, 2])), reason == "success"))
+                if name == "rejected" and grasp is not None:
+                    by_test["cone" if pairs["quality"][m] < cone else "torque"][reason] += 1
                 if name == "free" and grasp is not None:
                     o = pairs["owner"][m]
                     T = objects[o].T_world_obj
@@ -181,6 +208,9 @@ def main() -> None:
     ratio, width, ok = (np.array(c) for c in zip(*free_trials)) if free_trials else ([], [], [])
     out["free_by_torque_ratio"] = binned(ratio, ok, TORQUE_BINS)
     out["free_by_width"] = binned(width, ok, WIDTH_BINS)
+    out["by_height"] = {name: binned(*zip(*rows), HEIGHT_BINS) if rows else [] for name, rows in heights.items()}
+    out["rejected_by_test"] = {test: {"trials": sum(c.values()), "successes": c["success"], "reasons": dict(c)}
+                               for test, c in by_test.items()}
     print(json.dumps(out, indent=1))
 
 

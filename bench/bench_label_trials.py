@@ -83,9 +83,9 @@ def binned(values, successes, edges) -> list[dict]:
 
 def pair_kinds(cfg, sc, objects, grid, tray):
     """Visible pairs with an approach free on their object: world pairs (dict of (M, 3) p1, p2, e1, e2 and (M,)
-    owner, the object index, and quality, the labels' antipodal quality), kind (M,) index into KINDS (-1: labelled
-    0 and no approach free in the scene), the approach bits free with the rule (M, K), those clear of the table
-    (M, K) and the rule's depths (M, K) m."""
+    owner, the object index, quality, the labels' antipodal quality, and height, the midpoint's z), kind (M,)
+    index into KINDS (-1: labelled 0 and no approach free in the scene), the approach bits free with the rule
+    (M, K), those clear of the table (M, K) and the rule's depths (M, K) m."""
     cat, owner = scene_pairs(objects)
     quality = np.concatenate([np.asarray(o.labels.quality, dtype=np.float64) for o in objects])
     visible = (surface_mask(sc.tsdf_clean, grid, cat["p1"], cfg.scene.surface_threshold)
@@ -104,7 +104,8 @@ def pair_kinds(cfg, sc, objects, grid, tray):
     centres, g = 0.5 * (p1 + p2), normalize(p2 - p1)
     depth = rule.depths(centres, g, e1, e2, openings, K)
     clear = ~table_collisions(centres, g, e1, e2, openings, K, depth=depth) & (approach_z(e1, e2, K) <= APPROACH_MAX_Z)
-    return dict(p1=p1, p2=p2, e1=e1, e2=e2, owner=owner[idx], quality=quality[idx]), kind, pulled, clear, depth
+    return (dict(p1=p1, p2=p2, e1=e1, e2=e2, owner=owner[idx], quality=quality[idx], height=centres[:, 2]), kind,
+            pulled, clear, depth)
 
 
 def grasp_of(pairs, m, angles, depth) -> Grasp | None:
@@ -179,7 +180,7 @@ def main() -> None:
                 continue
             groups = [rows]
             if args.by_height:  # as many of each height group (HEIGHT_BINS) as --per-kind asks
-                z = 0.5 * (pairs["p1"][rows, 2] + pairs["p2"][rows, 2])
+                z = pairs["height"][rows]
                 groups = [rows[(z >= lo) & (z < hi)] for lo, hi in zip(HEIGHT_BINS[:-1], HEIGHT_BINS[1:])]
             picked = [rng.choice(g, size=min(args.per_kind, len(g)), replace=False) for g in groups]
             for m in np.concatenate(picked).astype(int):
@@ -188,7 +189,7 @@ def main() -> None:
                           trial(cfg, shapes, [o.T_world_obj for o in objects], tray, grasp))
                 reasons[name][reason] += 1
                 if name in heights and grasp is not None:
-                    heights[name].append((float(0.5 * (pairs["p1"][m, 2] + pairs["p2"][m, 2])), reason == "success"))
+                    heights[name].append((float(pairs["height"][m]), reason == "success"))
                 if name == "rejected" and grasp is not None:
                     by_test["cone" if pairs["quality"][m] < cone else "torque"][reason] += 1
                 if name == "free" and grasp is not None:

@@ -13,8 +13,8 @@ Usage: python bench/bench_quality.py --data OUT [--data OUT2 ...] --checkpoint R
 Prints one JSON object: all pairs, and per view count (tsdf/<n>), per object
 count and per height of the pair's midpoint over the table (``by_height``, in
 mm: low objects, where the arm's last-object slips are; with the share of
-each kind among its negatives), and ``by_negative_kind``: which negatives the scorers mistake for
-positives. That needs the kind of each negative, which a scene file records
+each kind among its negatives), and ``by_negative_kind``: which negatives
+the scorers mistake for positives. That needs the kind of each negative, which a scene file records
 only as counts for the labels of all its views (``label_stats``: collisions,
 then pairs labelled 0 on their object, then mismatched, then hard mismatched), so it covers the
 volumes that hold exactly those pairs (the volume of all the views); ``--split all`` scores every scene (scenes of held-out objects, say
